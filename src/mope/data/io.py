@@ -1,0 +1,205 @@
+"""Readers for the per-frame files (colour, depth, masks) and the TUM text formats.
+
+Every reader raises :class:`DataError` naming the file and the problem, never a deep traceback.
+OpenCV does the decoding (fast, and it keeps 16-bit PNGs 16-bit with ``IMREAD_UNCHANGED``).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from mope.data.frame import DataError
+
+#: TUM / Bonn / synthetic depth PNGs: 5000 units per metre.
+TUM_DEPTH_SCALE = 5000.0
+
+
+def _imread(path: Path, flags: int) -> np.ndarray:
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: file not found")
+    img = cv2.imread(str(path), flags)
+    if img is None:
+        raise DataError(f"{path}: unreadable image (corrupt or unsupported format)")
+    return img
+
+
+def check_size(img: np.ndarray, path: Path, width: int, height: int) -> None:
+    """Raise DataError if ``img`` is not ``height`` x ``width``."""
+    if img.shape[0] != height or img.shape[1] != width:
+        raise DataError(f"{path}: image is {img.shape[1]}x{img.shape[0]}, expected "
+                        f"{width}x{height} (the camera intrinsics' size)")
+
+
+def to_rgb_uint8(img: np.ndarray, path: Path | str) -> np.ndarray:
+    """OpenCV BGR/BGRA/gray (8 or 16 bit) -> (H, W, 3) RGB uint8."""
+    if img.ndim == 2:
+        img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+    elif img.ndim != 3 or img.shape[2] not in (3, 4):
+        raise DataError(f"{path}: expected a colour image, got shape {img.shape}")
+    if img.shape[2] == 4:
+        img = cv2.cvtColor(img, cv2.COLOR_BGRA2BGR)
+    if img.dtype == np.uint16:
+        img = (img.astype(np.float32) * (255.0 / 65535.0) + 0.5).astype(np.uint8)
+    elif img.dtype != np.uint8:
+        raise DataError(f"{path}: colour image must be 8- or 16-bit, got {img.dtype}")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def read_rgb_u8(path: Path) -> np.ndarray:
+    """Colour image file -> (H, W, 3) RGB uint8."""
+    return to_rgb_uint8(_imread(path, cv2.IMREAD_UNCHANGED), path)
+
+
+def read_depth(path: Path, scale: float = TUM_DEPTH_SCALE) -> np.ndarray:
+    """Depth file -> (H, W) float32 metres, 0 = invalid.
+
+    ``.png``/``.tif``: single-channel 16-bit integers, ``scale`` units per metre (TUM: 5000).
+    ``.npy``: a 2-D float array in metres; NaN/inf/negative values are an error (holes must be 0).
+    """
+    path = Path(path)
+    if path.suffix.lower() == ".npy":
+        if not path.is_file():
+            raise DataError(f"{path}: file not found")
+        try:
+            d = np.load(path, allow_pickle=False)
+        except (OSError, ValueError) as e:
+            raise DataError(f"{path}: unreadable .npy depth ({e})") from None
+        if d.ndim == 3 and d.shape[-1] == 1:
+            d = d[..., 0]
+        if d.ndim != 2 or not np.issubdtype(d.dtype, np.number):
+            raise DataError(f"{path}: .npy depth must be a 2-D numeric array, got "
+                            f"{d.dtype} {d.shape}")
+        d = d.astype(np.float32)
+        if not np.isfinite(d).all():
+            raise DataError(f"{path}: .npy depth holds {int((~np.isfinite(d)).sum())} NaN/inf "
+                            f"values (use 0 for invalid pixels)")
+        if (d < 0).any():
+            raise DataError(f"{path}: .npy depth holds negative values")
+        return d
+    raw = _imread(path, cv2.IMREAD_UNCHANGED)
+    if raw.ndim != 2 or raw.dtype != np.uint16:
+        kind = f"{raw.dtype}, {raw.shape[2] if raw.ndim == 3 else 1} channel(s)"
+        raise DataError(f"{path}: depth image is not 16-bit single-channel ({kind}); depth PNGs "
+                        f"must be uint16 with {scale:g} units per metre")
+    return raw.astype(np.float32) / np.float32(scale)
+
+
+def read_mask(path: Path) -> np.ndarray:
+    """8-bit mask file -> (H, W) bool, True where the value is > 127 (255 = dynamic)."""
+    m = _imread(path, cv2.IMREAD_UNCHANGED)
+    if m.ndim == 3:
+        m = m[..., 0]
+    if m.dtype != np.uint8:
+        raise DataError(f"{path}: mask must be 8-bit (255 = dynamic), got {m.dtype}")
+    return m > 127
+
+
+# ---- TUM text formats ---------------------------------------------------------------------------
+
+def read_tum_list(path: Path, min_columns: int = 2) -> tuple[np.ndarray, list[list[str]]]:
+    """Read a TUM list (``rgb.txt``, ``depth.txt``, ``groundtruth.txt``).
+
+    Like TUM's ``associate.read_file_list``: ``#`` lines are comments, commas and tabs separate
+    like spaces. Unlike it, unsorted or duplicate timestamps are an error (a dict would silently
+    drop duplicates).
+
+    Returns:
+        timestamps (N,) float64 and, per line, the remaining columns as strings.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: file not found")
+    ts: list[float] = []
+    rows: list[list[str]] = []
+    lines: list[int] = []
+    with open(path) as f:
+        for lineno, line in enumerate(f, 1):
+            line = line.replace(",", " ").replace("\t", " ").strip()
+            if not line or line.startswith("#"):
+                continue
+            cols = line.split()
+            if len(cols) < min_columns:
+                raise DataError(f"{path}:{lineno}: expected at least {min_columns} columns, got "
+                                f"{len(cols)}")
+            try:
+                t = float(cols[0])
+            except ValueError:
+                raise DataError(f"{path}:{lineno}: timestamp {cols[0]!r} is not a number") from None
+            if not np.isfinite(t):
+                raise DataError(f"{path}:{lineno}: timestamp {cols[0]!r} is not finite")
+            if ts and t == ts[-1]:
+                raise DataError(f"{path}:{lineno}: duplicate timestamp {cols[0]} (also on line "
+                                f"{lines[-1]})")
+            if ts and t < ts[-1]:
+                raise DataError(f"{path}:{lineno}: timestamps are not sorted ({cols[0]} after "
+                                f"{ts[-1]:.6f} on line {lines[-1]})")
+            ts.append(t)
+            rows.append(cols[1:])
+            lines.append(lineno)
+    return np.asarray(ts, dtype=np.float64), rows
+
+
+def pose_from_tum(values) -> np.ndarray:
+    """``tx ty tz qx qy qz qw`` -> (4, 4) float64 camera-to-world (quaternion normalised)."""
+    v = np.asarray(values, dtype=np.float64)
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_quat(v[3:7]).as_matrix()  # scipy order is (x, y, z, w) like TUM
+    T[:3, 3] = v[:3]
+    return T
+
+
+def read_tum_trajectory(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Read a TUM trajectory ``t tx ty tz qx qy qz qw`` (camera-to-world).
+
+    Returns:
+        timestamps (N,) float64 and poses (N, 4, 4) float64.
+    """
+    path = Path(path)
+    ts, rows = read_tum_list(path, min_columns=8)
+    poses = np.empty((len(ts), 4, 4))
+    for i, cols in enumerate(rows):
+        try:
+            v = np.array([float(c) for c in cols[:7]])
+        except ValueError:
+            raise DataError(f"{path}: row {i + 1} (t={ts[i]:.6f}) is not numeric") from None
+        if not np.isfinite(v).all():
+            raise DataError(f"{path}: row {i + 1} (t={ts[i]:.6f}) holds NaN/inf")
+        if np.linalg.norm(v[3:7]) < 1e-9:
+            raise DataError(f"{path}: row {i + 1} (t={ts[i]:.6f}) has a zero quaternion")
+        poses[i] = pose_from_tum(v)
+    return ts, poses
+
+
+def format_tum_line(timestamp: float, pose_c2w: np.ndarray) -> str:
+    """One TUM trajectory line ``t tx ty tz qx qy qz qw`` for a (4, 4) camera-to-world pose."""
+    T = np.asarray(pose_c2w, dtype=np.float64)
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        raise ValueError(f"pose at t={timestamp}: expected a finite (4, 4) matrix, got "
+                         f"shape {T.shape}")
+    R = T[:3, :3]
+    if np.abs(R.T @ R - np.eye(3)).max() > 1e-4 or np.linalg.det(R) <= 0:
+        raise ValueError(f"pose at t={timestamp}: rotation block is not a rotation matrix")
+    q = Rotation.from_matrix(R).as_quat()  # (x, y, z, w)
+    if q[3] < 0:  # one of the two equivalent signs, for stable files
+        q = -q
+    t = T[:3, 3]
+    return (f"{timestamp:.6f} {t[0]:.9f} {t[1]:.9f} {t[2]:.9f} "
+            f"{q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}")
+
+
+def write_tum_trajectory(path: Path, timestamps, poses) -> None:
+    """Write (N,) timestamps and (N, 4, 4) camera-to-world poses as a TUM trajectory file."""
+    ts = np.asarray(timestamps, dtype=np.float64).reshape(-1)
+    P = np.asarray(poses, dtype=np.float64)
+    if P.ndim != 3 or P.shape[1:] != (4, 4) or len(P) != len(ts):
+        raise ValueError(f"write_tum_trajectory({path}): need timestamps (N,) and poses "
+                         f"(N, 4, 4), got {ts.shape} and {P.shape}")
+    if len(ts) > 1 and not (np.diff(ts) > 0).all():
+        raise ValueError(f"write_tum_trajectory({path}): timestamps must be strictly increasing")
+    lines = [format_tum_line(t, T) for t, T in zip(ts, P)]
+    Path(path).write_text("# timestamp tx ty tz qx qy qz qw\n" + "".join(ln + "\n" for ln in lines))
