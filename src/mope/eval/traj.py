@@ -258,7 +258,11 @@ def evaluate_trajectory(est: TrajLike, gt: TrajLike, align: Align = "se3", max_d
         if n < need:
             raise ValueError(f"only {n} associated pose(s) between {est_name} and {gt_name}: "
                              f"{cfg.align} alignment needs at least {need}")
-        _, _, s = aligned.align(ref, correct_scale=cfg.align == "sim3")
+        try:
+            _, _, s = aligned.align(ref, correct_scale=cfg.align == "sim3")
+        except Exception as e:  # evo's GeometryException, e.g. an estimate that never moves
+            raise ValueError(f"{cfg.align} alignment of {est_name} to {gt_name} failed: {e} "
+                             "(degenerate trajectory, e.g. one that never moves)") from None
         scale = float(s)
     ape = metrics.APE(metrics.PoseRelation.translation_part)
     ape.process_data((ref, aligned))
