@@ -1,0 +1,111 @@
+"""SLAM targets of issue 5, side by side: mope vs memoryless on static / stop_and_go / linger.
+
+    python benchmarks/slam.py [--frames 60] [--width 320] [--height 240] [--scenarios ...]
+                              [--out DIR] [--json OUT] [--set key=value ...]
+
+Prints, per scenario: ATE (cm) of both methods and their ratio (target: <= 0.85 on dynamic
+scenarios, mope within 5 % of memoryless and < 1 cm on static), ghost-region PSNR and its
+difference (target >= +1 dB), Gaussians, ms/frame (target: mope <= memoryless, >= 1 frame/s),
+the filter's share of the frame time (target <= 2 %), and peak RSS.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def _value(s: str):
+    try:
+        return json.loads(s)
+    except json.JSONDecodeError:
+        return s
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--frames", type=int, default=60)
+    ap.add_argument("--width", type=int, default=320)
+    ap.add_argument("--height", type=int, default=240)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--scenarios", nargs="+", default=["static", "stop_and_go", "linger"])
+    ap.add_argument("--methods", nargs="+", default=["mope", "memoryless"])
+    ap.add_argument("--out", type=Path, default=Path("bench_out/slam"))
+    ap.add_argument("--json", type=Path, default=None, help="write all numbers here")
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="config overrides for both methods, e.g. mapping.iterations=10")
+    ap.add_argument("--no-progress", action="store_true")
+    a = ap.parse_args(argv)
+
+    from mope.slam.api import run_slam
+    from mope.slam.config import SlamConfig, apply_overrides
+    from mope.synth import SynthConfig, generate
+
+    overrides = {k: _value(v) for k, v in (s.split("=", 1) for s in a.set)}
+    _warm_up()
+    results: dict = {}
+    for sc in a.scenarios:
+        data = a.out / f"data_{sc}_{a.width}x{a.height}_{a.frames}_s{a.seed}"
+        if not (data / "rgb.txt").is_file():
+            generate(SynthConfig(out=data, scenario=sc, frames=a.frames, width=a.width,
+                                 height=a.height, seed=a.seed, overwrite=True,
+                                 progress=not a.no_progress))
+        results[sc] = {}
+        for method in a.methods:
+            cfg = apply_overrides(SlamConfig(method=method), overrides)
+            r = run_slam(data, a.out / f"{sc}_{method}", cfg, progress=not a.no_progress)
+            results[sc][method] = {"metrics": r["metrics"], "timing": r["timing"]}
+    print(table(results))
+    if a.json:
+        a.json.parent.mkdir(parents=True, exist_ok=True)
+        a.json.write_text(json.dumps(results, indent=2, default=str))
+    return 0
+
+
+def _warm_up() -> None:
+    """Build/load the rasteriser once so that no run's timing includes the C++ build."""
+    import torch
+
+    from mope.render import rasterize
+
+    rasterize(torch.zeros(1, 3) + torch.tensor([0.0, 0.0, 2.0]), torch.tensor([[1.0, 0, 0, 0]]),
+              torch.full((1, 3), -3.0), torch.zeros(1), torch.ones(1, 3), torch.eye(4),
+              torch.tensor([[50.0, 0, 16], [0, 50.0, 12], [0, 0, 1]]), 32, 24)
+
+
+def _f(x, scale=1.0, nd=2):
+    return "n/a" if x is None else f"{x * scale:.{nd}f}"
+
+
+def table(results: dict) -> str:
+    head = (f"{'scenario':<12} {'method':<11} {'ATE cm':>7} {'ghost dB':>9} {'bg dB':>7} "
+            f"{'Gauss':>7} {'ms/fr':>7} {'fps':>5} {'filter%':>8} {'RSS MB':>7}")
+    lines = [head, "-" * len(head)]
+    for sc, per in results.items():
+        for method, r in per.items():
+            m, t = r["metrics"], r["timing"]
+            ms = t["ms_per_frame"]
+            lines.append(
+                f"{sc:<12} {method:<11} {_f(m.get('ate_rmse_m'), 100):>7} "
+                f"{_f(m.get('ghost_psnr_db')):>9} {_f(m.get('bg_psnr_db')):>7} "
+                f"{m.get('num_gaussians', 0):>7} {_f(ms['total'], 1, 0):>7} "
+                f"{_f(1000 / ms['total'] if ms['total'] else None, 1, 2):>5} "
+                f"{_f(ms['filter'] / ms['total'] if ms['total'] else None, 100, 2):>8} "
+                f"{_f(t.get('peak_rss_mb'), 1, 0):>7}")
+        if "mope" in per and "memoryless" in per:
+            a, b = per["mope"], per["memoryless"]
+            ea, eb = a["metrics"].get("ate_rmse_m"), b["metrics"].get("ate_rmse_m")
+            ga, gb = a["metrics"].get("ghost_psnr_db"), b["metrics"].get("ghost_psnr_db")
+            ta, tb = a["timing"]["ms_per_frame"]["total"], b["timing"]["ms_per_frame"]["total"]
+            lines.append(
+                f"{'':<12} {'mope/memo':<11} ATE ratio {_f(ea / eb if ea and eb else None)}"
+                f"  ghost diff {_f(ga - gb if ga is not None and gb is not None else None)} dB"
+                f"  Gaussians ratio {_f(a['metrics']['num_gaussians'] / max(b['metrics']['num_gaussians'], 1))}"
+                f"  time ratio {_f(ta / tb if tb else None)}")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

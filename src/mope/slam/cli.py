@@ -1,0 +1,159 @@
+"""``mope run`` and ``mope demo``.
+
+``mope run --data DIR --method {mope,memoryless} --out DIR [--config FILE] [overrides]``:
+overrides are tyro's nested flags of SlamConfig, e.g. ``--permanence.tau-ins 0.5``,
+``--mapping.iterations 30``, ``--ablation.opacity-decay False``. Values from ``--config FILE``
+(JSON, or YAML with pyyaml) are the defaults the flags override.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated
+
+from mope.slam.config import SlamConfig, load_config
+
+
+@dataclass
+class RunArgs:
+    """Run the SLAM system on a sequence and write trajectory, map, metrics and images."""
+
+    data: Path
+    """Sequence folder (TUM format, synthetic, iPhone image folder) or video."""
+    out: Path
+    """Output folder."""
+    config: Path | None = None
+    """Config file (JSON / YAML) whose values the flags below override."""
+    progress: bool = True
+    """Show a progress bar."""
+    slam: SlamConfig = field(default_factory=SlamConfig)
+    """The system's configuration (flags without a prefix, e.g. --method, --permanence.tau-ins)."""
+
+
+def _parse_run(argv: list[str]) -> RunArgs:
+    import tyro
+
+    # --config FILE first: its values become the defaults of every flag
+    base = SlamConfig()
+    for i, a in enumerate(argv):
+        if a == "--config" and i + 1 < len(argv):
+            base = load_config(Path(argv[i + 1]))
+        elif a.startswith("--config="):
+            base = load_config(Path(a.split("=", 1)[1]))
+    spec = Annotated[SlamConfig, tyro.conf.arg(name="")]
+    Args = dataclasses.make_dataclass("RunArgs", [
+        ("data", Annotated[Path, tyro.conf.arg(help=_doc("data"))]),
+        ("out", Annotated[Path, tyro.conf.arg(help=_doc("out"))]),
+        ("config", Annotated[Path | None, tyro.conf.arg(help=_doc("config"))], None),
+        ("progress", Annotated[bool, tyro.conf.arg(help=_doc("progress"))], True),
+        ("slam", spec, field(default_factory=lambda: base)),
+    ])
+    Args.__doc__ = RunArgs.__doc__
+    # FlagConversionOff: booleans take an explicit value (--ablation.opacity-decay False)
+    a = tyro.cli(Args, args=argv, prog="mope run", config=(tyro.conf.FlagConversionOff,))
+    return RunArgs(a.data, a.out, a.config, a.progress, a.slam)
+
+
+def _doc(name: str) -> str:
+    return {"data": "Sequence folder (TUM format, synthetic, iPhone image folder) or video.",
+            "out": "Output folder.",
+            "config": "Config file (JSON / YAML) whose values the other flags override.",
+            "progress": "Show a progress bar."}[name]
+
+
+def run_main(argv: list[str] | None = None) -> int:
+    """``mope run``. Returns the exit status (2 on bad input, with a one-line message)."""
+    from mope.data import DataError
+    from mope.slam.api import run_slam
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        args = _parse_run(argv)
+        res = run_slam(args.data, args.out, args.slam, progress=args.progress)
+    except (DataError, ValueError, FileNotFoundError) as e:
+        print(f"mope run: error: {e}", file=sys.stderr)
+        return 2
+    m, t = res["metrics"], res["timing"]
+    print(_summary(args.slam.method, m, t))
+    print(f"outputs in {args.out} (images in {Path(args.out) / 'images'})")
+    return 0
+
+
+def _fmt(x, scale: float = 1.0, nd: int = 2) -> str:
+    return "n/a" if x is None else f"{x * scale:.{nd}f}"
+
+
+def _summary(method: str, m: dict, t: dict) -> str:
+    return (f"{method}: ATE {_fmt(m.get('ate_rmse_m'), 100)} cm, ghost PSNR "
+            f"{_fmt(m.get('ghost_psnr_db'))} dB, bg PSNR {_fmt(m.get('bg_psnr_db'))} dB, "
+            f"{m.get('num_gaussians')} Gaussians, {_fmt(t['ms_per_frame']['total'], 1, 0)} ms/frame")
+
+
+# ------------------------------------------------------------------ demo
+
+
+@dataclass
+class DemoArgs:
+    """Generate a small stop_and_go sequence, run mope and memoryless on it, compare."""
+
+    out: Path = Path("mope_demo")
+    """Output folder (sequence in OUT/data, runs in OUT/mope and OUT/memoryless)."""
+    frames: int = 40
+    """Frames of the generated sequence."""
+    width: int = 160
+    """Image width."""
+    height: int = 120
+    """Image height."""
+    seed: int = 0
+    """Generator seed."""
+    scenario: str = "stop_and_go"
+    """Synthetic scenario."""
+    progress: bool = True
+    """Show progress bars."""
+
+
+def demo_main(argv: list[str] | None = None) -> int:
+    """``mope demo``: prints a side-by-side table of mope vs memoryless."""
+    import tyro
+
+    from mope.slam.api import run_slam
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    a = tyro.cli(DemoArgs, args=argv, prog="mope demo")
+    data = a.out / "data"
+    t0 = time.perf_counter()
+    if not (data / "rgb.txt").is_file():
+        from mope.synth import SynthConfig, generate
+
+        generate(SynthConfig(out=data, scenario=a.scenario, frames=a.frames, width=a.width,
+                             height=a.height, seed=a.seed, overwrite=True, progress=a.progress))
+    rows = {}
+    for method in ("mope", "memoryless"):
+        cfg = SlamConfig(method=method)
+        res = run_slam(data, a.out / method, cfg, progress=a.progress)
+        rows[method] = (res["metrics"], res["timing"])
+    print()
+    print(demo_table(rows))
+    print(f"\nimages: {a.out / 'mope' / 'images'} and {a.out / 'memoryless' / 'images'}")
+    print(f"demo took {time.perf_counter() - t0:.0f} s")
+    (a.out / "summary.json").write_text(json.dumps(
+        {k: {"metrics": {kk: v[0].get(kk) for kk in ("ate_rmse_m", "ghost_psnr_db", "bg_psnr_db",
+                                                     "num_gaussians")},
+             "ms_per_frame": v[1]["ms_per_frame"]} for k, v in rows.items()}, indent=2))
+    return 0
+
+
+def demo_table(rows: dict) -> str:
+    """Side-by-side text table: ATE (cm), ghost PSNR (dB), bg PSNR, Gaussians, ms/frame."""
+    head = f"{'method':<12} {'ATE cm':>8} {'ghost PSNR':>11} {'bg PSNR':>8} {'Gaussians':>10} {'ms/frame':>9}"
+    lines = [head, "-" * len(head)]
+    for name, (m, t) in rows.items():
+        lines.append(f"{name:<12} {_fmt(m.get('ate_rmse_m'), 100):>8} "
+                     f"{_fmt(m.get('ghost_psnr_db')):>11} {_fmt(m.get('bg_psnr_db')):>8} "
+                     f"{m.get('num_gaussians', 0):>10} {_fmt(t['ms_per_frame']['total'], 1, 0):>9}")
+    return "\n".join(lines)

@@ -1,0 +1,387 @@
+"""Every tunable number of the SLAM system, as one nested dataclass (tyro-friendly).
+
+Method presets (``SlamConfig.method``):
+
+* ``mope`` — the paper's full system: temporal fusion, semantic prior (when enabled), insertion
+  gating and opacity decay, each switchable through ``ablation``;
+* ``memoryless`` — the WildGS-SLAM-like baseline of DESIGN.md section 1: *the same system with the
+  memory switched off*, i.e. temporal fusion off (p_t = m_t, ``PermanenceConfig.memoryless``) and
+  every other part (uncertainty weighting, semantic prior, insertion gate, opacity decay) exactly
+  as configured. This is a deliberate choice: the comparison then isolates Motion Permanence.
+
+``resolve(cfg)`` turns the method and the ablation switches into the settings the parts read
+(e.g. ``permanence.memoryless``); the system always runs a resolved config.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+import typing
+from dataclasses import dataclass, field, fields, is_dataclass
+from pathlib import Path
+from typing import Literal
+
+from mope.permanence.config import PermanenceConfig
+
+
+from mope.uncertainty.config import SemanticConfig, UncertaintyConfig
+
+
+def _default_semantic() -> SemanticConfig:
+    # the full system uses the real person segmenter (mediapipe wheel, CPU)
+    return SemanticConfig(kind="mediapipe")
+
+
+@dataclass
+class AblationConfig:
+    """The switches of the paper's ablation table (Table "progressive ablation")."""
+
+    temporal_fusion: bool = True
+    """Temporal fusion (the paper's Motion Permanence, L_t from L~_{t-1->t}); off: p_t = m_t."""
+    semantic_prior: bool = True
+    """Semantic prior d_t^sem / M_t^sem from the person segmenter (``SlamConfig.semantic``)."""
+    insertion_gating: bool = True
+    """Fail-closed insertion gate M_t^keep = 1[max(p_t, eta M_sem) < tau_ins] + skip rule; off:
+    every valid-depth pixel may be inserted (the posterior still weights the losses)."""
+    opacity_decay: bool = True
+    """Gaussian-level post-cleanup alpha_i <- max(rho alpha_i, alpha_min) on candidates."""
+
+
+ABLATION_ROWS = ("temporal_fusion", "tf_semantic", "tf_gating", "tf_decay", "full")
+
+
+def ablation_preset(name: str) -> AblationConfig:
+    """The five rows of the paper's ablation table: temporal fusion only; TF + semantic prior;
+    TF + insertion gating; TF + opacity decay; full."""
+    rows = {
+        "temporal_fusion": AblationConfig(True, False, False, False),
+        "tf_semantic": AblationConfig(True, True, False, False),
+        "tf_gating": AblationConfig(True, False, True, False),
+        "tf_decay": AblationConfig(True, False, False, True),
+        "full": AblationConfig(True, True, True, True),
+    }
+    if name not in rows:
+        raise ValueError(f"unknown ablation row {name!r}; valid: {list(rows)}")
+    return rows[name]
+
+
+@dataclass
+class TrackingConfig:
+    """Frame-to-model dense alignment (weighted Gauss-Newton / LM on SE(3), coarse to fine)."""
+
+    pyramid_levels: int = 3
+    """Number of pyramid levels (each halves the resolution)."""
+    min_level_width: int = 40
+    """Coarser levels are used only while they are at least this many pixels wide."""
+    iterations: tuple[int, ...] = (12, 8, 5)
+    """Gauss-Newton iterations per level, coarsest first (the last entries apply when fewer
+    levels are used)."""
+    sigma_photo: float = 0.03
+    """sigma_I: photometric noise scale (grayscale in [0, 1]); residuals are divided by it."""
+    sigma_depth: float = 0.0025
+    """sigma_D: depth noise in metres at 1 m; sigma_D(z) = sigma_depth * z^2 (structured-light
+    sensors: ~1 cm at 2 m, ~3 cm at 3.5 m)."""
+    depth_edge_rel: float = 0.05
+    """No depth residual where the render depth changes by more than this fraction per pixel."""
+    depth_weight: float = 1.0
+    """lambda_D: weight of the depth term relative to the photometric term."""
+    huber: float = 1.5
+    """Huber threshold on the normalised residual (robust weight)."""
+    alpha_valid: float = 0.95
+    """A render pixel is valid for the residuals where its alpha exceeds this."""
+    lm_damping: float = 1e-3
+    """Levenberg-Marquardt damping, relative to the Hessian diagonal."""
+    exposure: bool = True
+    """Affine exposure compensation a I_t + b, solved jointly (8-dof system)."""
+    exposure_prior: float = 1e2
+    """Prior stiffness pulling (a, b) toward (1, 0) (in units of the normalised Hessian)."""
+    min_valid_fraction: float = 0.05
+    """Divergence: fewer valid residual pixels than this fraction of the image -> lost."""
+    max_translation_jump: float = 0.10
+    """Divergence: tracked pose further than this (m) from the constant-velocity prediction."""
+    max_rotation_jump_deg: float = 10.0
+    """Divergence: tracked rotation further than this (deg) from the prediction."""
+    max_residual_ratio: float = 4.0
+    """Divergence: final weighted residual above this multiple of the running median."""
+    residual_history: int = 20
+    """How many past frames the running median residual uses."""
+    convergence_eps: float = 1e-5
+    """Stop a level when the update norm falls below this."""
+    depth_max: float = 10.0
+    """Ignore input depth beyond this (m)."""
+
+
+@dataclass
+class KeyframeConfig:
+    """Keyframe selection and the local mapping window."""
+
+    translation: float = 0.06
+    """t_kf: new keyframe when the camera moved more than this (m) since the last keyframe."""
+    rotation_deg: float = 5.0
+    """r_kf: ... or rotated more than this (deg)."""
+    min_overlap: float = 0.85
+    """... or the map covers (render alpha > 0.5) less than this fraction of the frame."""
+    max_interval: int = 8
+    """... or at least every this many frames."""
+    window: int = 5
+    """W: mapping window = the last W keyframes."""
+    evidence_keyframes: int = 30
+    """Bounded set of keyframes kept for cleanup evidence (memory bounded)."""
+
+
+@dataclass
+class MappingConfig:
+    """Insertion, window optimisation, densification/pruning, cleanup, final refinement."""
+
+    resolution_scale: float = 0.5
+    """Mapping resolution as a fraction of the input (0.5: 160x120 for a 320x240 input)."""
+    insert_stride: int = 1
+    """Insert a Gaussian every this many pixels (grid step at mapping resolution)."""
+    insert_alpha: float = 0.5
+    """Insert where the render alpha is below this (map empty) ..."""
+    insert_behind_rel: float = 0.05
+    """... or where the render depth lies behind the observed depth by more than
+    max(rel * D, abs) (the map is behind the observed surface)."""
+    insert_behind_abs: float = 0.05
+    """Absolute part of the behind-surface tolerance (m)."""
+    init_opacity: float = 0.9
+    """Initial opacity of new Gaussians."""
+    scale_factor: float = 0.7
+    """Initial isotropic scale = scale_factor * depth / f_map * insert_stride (f_map: focal length
+    at mapping resolution). Below 1 so that a pixel is dominated by its own Gaussian: with
+    front-to-back compositing, overlapping neighbours bias the rendered depth toward the camera."""
+    iterations: int = 15
+    """Window optimisation iterations per keyframe (one random window keyframe each)."""
+    first_iterations: int = 40
+    """Iterations after the first keyframe (map initialisation)."""
+    lr_means: float = 1e-3
+    """Adam learning rate of the means (m)."""
+    lr_log_scales: float = 5e-3
+    """... of the log-scales."""
+    lr_quats: float = 1e-3
+    """... of the quaternions."""
+    lr_opacity: float = 5e-2
+    """... of the opacity logits."""
+    lr_colors: float = 5e-3
+    """... of the colours."""
+    color_depth_mix: float = 0.5
+    """alpha: loss = alpha * L_rgb + (1 - alpha) * L_depth (DESIGN: 0.5, 0.8 for TUM)."""
+    ssim_weight: float = 0.2
+    """Weight of the SSIM term inside L_rgb: (1 - s) L1 + s (1 - SSIM)/2."""
+    min_mapping_weight: float = 0.1
+    """Pixels whose mapping weight 0.5 / beta~^2 is below this are left out (DESIGN section 3)."""
+    max_mapping_weight: float = 5.0
+    """Upper clamp of the mapping weight 0.5 / beta~^2 (beta clipped at 0.1 gives up to 50)."""
+    uncertainty_steps: int = 1
+    """Uncertainty-model training steps per mapping iteration (lambda_u L_unc, renders detached)."""
+    densify_every: int = 10
+    """Densify/prune every this many mapping iterations."""
+    densify_grad: float = 2e-4
+    """Clone/split Gaussians whose mean-gradient norm (averaged) exceeds this."""
+    densify_max_fraction: float = 0.02
+    """At most this fraction of the map is cloned/split per densification (largest gradients
+    first): our loss is a per-pixel mean, so 3DGS's absolute gradient threshold alone lets the
+    map grow ~10x over a few keyframes on CPU-sized images."""
+    densify_max_scale: float = 0.05
+    """Split instead of clone above this scale (m)."""
+    prune_opacity: float = 0.02
+    """Prune Gaussians with opacity below this (but not those the cleanup faded: see alpha_min)."""
+    prune_max_scale: float = 0.5
+    """Prune Gaussians larger than this (m)."""
+    max_gaussians: int = 200_000
+    """Hard cap on the map size (densification stops there)."""
+    cleanup_every: int = 1
+    """Online cleanup every this many keyframes."""
+    final_iterations_per_keyframe: int = 5
+    """Global refinement at the end: this many iterations per keyframe (poses fixed)."""
+    final_max_iterations: int = 300
+    """Cap of the global refinement iterations."""
+
+
+@dataclass
+class SlamConfig:
+    """The whole system. ``mope run --config FILE`` reads it (JSON/YAML); flags override."""
+
+    method: Literal["mope", "memoryless"] = "mope"
+    """mope: Motion Permanence on; memoryless: p_t = m_t (WildGS-SLAM-like baseline)."""
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    """Where every tensor lives; auto: cuda when available, else cpu."""
+    render_backend: Literal["auto", "reference", "cpu", "cuda"] = "auto"
+    """mope.render backend; auto picks cuda (gsplat) on GPU, the C++ kernel on CPU."""
+    seed: int = 0
+    """Random seed (mapping keyframe sampling, torch)."""
+    depth_source: Literal["sensor", "prior"] = "sensor"
+    """D_t: sensor depth of the dataset, or its depth_prior/ folder (``depth_prior`` overrides)."""
+    depth_prior: str | None = None
+    """Folder of predicted depth maps used as D_t (overrides depth_source)."""
+    max_frames: int | None = None
+    """Use at most this many frames."""
+    stride: int = 1
+    """Use every stride-th frame."""
+    start: int = 0
+    """First frame index."""
+    resize: tuple[int, int] | None = None
+    """Resize input images to (W, H) before use (intrinsics follow)."""
+    eval_every: int = 5
+    """Rendering metrics at every this-th frame (and at keyframes)."""
+    num_overlay_frames: int = 6
+    """Posterior / uncertainty overlays written for this many sampled frames."""
+    ablation: AblationConfig = field(default_factory=AblationConfig)
+    permanence: PermanenceConfig = field(default_factory=lambda: PermanenceConfig(filter_scale=0.5))
+    """Motion Permanence; the warp runs at half resolution (DESIGN section 3: "run it at reduced
+    resolution when that is faster"), which keeps the filter within ~1-2 % of the frame time."""
+    uncertainty: UncertaintyConfig = field(default_factory=UncertaintyConfig)
+    semantic: SemanticConfig = field(default_factory=_default_semantic)
+    """Semantic prior source (used when ablation.semantic_prior is on and kind != none)."""
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
+    mapping: MappingConfig = field(default_factory=MappingConfig)
+
+
+def resolve(cfg: SlamConfig) -> SlamConfig:
+    """A copy with the method preset and ablation switches applied to the parts' configs.
+
+    memoryless <=> method == "memoryless" or ablation.temporal_fusion is False."""
+    out = copy.deepcopy(cfg)
+    memoryless = cfg.method == "memoryless" or not cfg.ablation.temporal_fusion
+    out.permanence = dataclasses.replace(out.permanence, memoryless=memoryless)
+    if memoryless:
+        out.ablation = dataclasses.replace(out.ablation, temporal_fusion=False)
+    return out
+
+
+# ------------------------------------------------------------------ dict / file / overrides
+
+
+def config_to_dict(cfg) -> dict:
+    """Nested plain dict (JSON-able) of a config dataclass."""
+    return json.loads(json.dumps(dataclasses.asdict(cfg)))
+
+
+def _field_types(cls) -> dict:
+    return typing.get_type_hints(cls)
+
+
+def _coerce(value, tp, where: str):
+    """Coerce a JSON value to the annotated type ``tp`` (tuples from lists, ints to floats)."""
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if value is None:
+        if type(None) in args or tp is type(None):
+            return None
+        raise ValueError(f"config: {where} may not be null")
+    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
+        for a in args:
+            if a is type(None):
+                continue
+            try:
+                return _coerce(value, a, where)
+            except ValueError:
+                continue
+        raise ValueError(f"config: {where}: {value!r} does not fit {tp}")
+    if origin is Literal:
+        if value not in args:
+            raise ValueError(f"config: {where} must be one of {list(args)}, got {value!r}")
+        return value
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ValueError(f"config: {where} must be a list, got {value!r}")
+        inner = args[0] if args else object
+        return tuple(_coerce(v, inner, where) for v in value)
+    if is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ValueError(f"config: {where} must be a mapping, got {value!r}")
+        return _from_dict(tp, value, where + ".")
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ValueError(f"config: {where} must be true/false, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError(f"config: {where} must be a number, got {value!r}")
+        return float(value)
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ValueError(f"config: {where} must be an integer, got {value!r}")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise ValueError(f"config: {where} must be a string, got {value!r}")
+        return value
+    return value
+
+
+def _from_dict(cls, d: dict, prefix: str = ""):
+    types = _field_types(cls)
+    names = [f.name for f in fields(cls)]
+    unknown = sorted(set(d) - set(names))
+    if unknown:
+        raise ValueError(f"config: unknown key {prefix}{unknown[0]}; valid keys under "
+                         f"{prefix.rstrip('.') or 'the top level'}: {names}")
+    kwargs = {k: _coerce(v, types[k], prefix + k) for k, v in d.items()}
+    return cls(**kwargs)
+
+
+def config_from_dict(d: dict, base: SlamConfig | None = None) -> SlamConfig:
+    """SlamConfig from a (possibly partial) nested dict; missing keys keep ``base``'s values."""
+    merged = config_to_dict(base if base is not None else SlamConfig())
+    _merge(merged, d, "")
+    return _from_dict(SlamConfig, merged)
+
+
+def _merge(dst: dict, src: dict, prefix: str) -> None:
+    for k, v in src.items():
+        if k not in dst:
+            raise ValueError(f"config: unknown key {prefix}{k}; valid keys under "
+                             f"{prefix.rstrip('.') or 'the top level'}: {sorted(dst)}")
+        if isinstance(dst[k], dict) and isinstance(v, dict):
+            _merge(dst[k], v, prefix + k + ".")
+        else:
+            dst[k] = v
+
+
+def apply_overrides(cfg: SlamConfig, overrides: dict) -> SlamConfig:
+    """Apply dotted overrides, e.g. ``{"permanence.tau_ins": 0.5}``; unknown keys raise a
+    ValueError naming the key and listing the valid ones."""
+    nested: dict = {}
+    for key, value in overrides.items():
+        parts = key.split(".")
+        node = nested
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise ValueError(f"config: override {key!r} conflicts with another override")
+        node[parts[-1]] = value
+    return config_from_dict(nested, base=cfg)
+
+
+def load_config(path: Path, base: SlamConfig | None = None) -> SlamConfig:
+    """Read a config FILE (.json, or .yaml/.yml when pyyaml is installed)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"config file {path} does not exist")
+    text = path.read_text()
+    if path.suffix.lower() in (".yaml", ".yml"):
+        try:
+            import yaml
+        except ImportError as e:
+            raise ValueError(f"config file {path}: YAML needs pyyaml (pip install pyyaml), "
+                             f"or write the config as JSON") from e
+        data = yaml.safe_load(text) or {}
+    else:
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise ValueError(f"config file {path}: invalid JSON ({e})") from e
+    if not isinstance(data, dict):
+        raise ValueError(f"config file {path}: the top level must be a mapping")
+    try:
+        return config_from_dict(data, base=base)
+    except ValueError as e:
+        raise ValueError(f"config file {path}: {e}") from e
+
+
+def save_config(cfg: SlamConfig, path: Path) -> None:
+    Path(path).write_text(json.dumps(config_to_dict(cfg), indent=2) + "\n")

@@ -1,0 +1,236 @@
+"""Mapping on keyframes (paper section III-C/D): gated insertion, window optimisation with the
+posterior-weighted loss, online uncertainty training, densification/pruning, and the
+Gaussian-level post-cleanup; at the end a global refinement over all keyframes (poses fixed).
+
+Mapping loss per pixel u of a keyframe (DESIGN.md section 3):
+
+    L_map = mean_u  omega(u) [ alpha L_rgb(u) + (1 - alpha) L_depth(u) ],
+    omega(u) = 0.5 / beta~(u)^2   (beta~ = mapping_beta(beta, p), clamped; 0 below a floor)
+    L_rgb  = (1 - s) |I^ - I|_1 + s (1 - SSIM(I^, I)) / 2,   L_depth = |alpha^ D^ - D| (valid D)
+
+The uncertainty model is trained on the same renders (detached), lambda_u L_unc.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from mope.geometry import transform_points, unproject
+from mope.permanence import (PermanenceConfig, cleanup_candidates, decay_opacity, dynamic_ratio,
+                             gaussian_dynamic_evidence, insertion_gate, mapping_beta,
+                             skip_insertion)
+from mope.slam.config import AblationConfig, MappingConfig
+from mope.slam.gaussians import GaussianMap, render_map
+from mope.slam.keyframes import Keyframe
+
+
+def _ssim_map(a: Tensor, b: Tensor, window: int = 7) -> Tensor:
+    """Differentiable SSIM map of (H,W,3) images -> (H,W) (kornia, averaged over channels)."""
+    import kornia
+
+    s = kornia.metrics.ssim(a.permute(2, 0, 1)[None], b.permute(2, 0, 1)[None], window)
+    return s[0].mean(0)
+
+
+def mapping_weight(beta: Tensor, p: Tensor, cfg: MappingConfig, perm: PermanenceConfig) -> Tensor:
+    """omega = 0.5 / beta~^2 with beta~ = mapping_beta(beta, p): clamped at max_mapping_weight,
+    zero below min_mapping_weight. (h,w) -> (h,w)."""
+    bt = mapping_beta(beta, p, perm.mapping_min_static)
+    w = (0.5 / (bt * bt)).clamp(max=cfg.max_mapping_weight)
+    return torch.where(w < cfg.min_mapping_weight, torch.zeros_like(w), w)
+
+
+def insertion_candidates(depth: Tensor, keep: Tensor, render_alpha: Tensor, render_depth: Tensor,
+                         cfg: MappingConfig) -> Tensor:
+    """Pixels that get a new Gaussian: kept by the gate, valid depth, on the insertion grid, and
+    the map is empty there (render alpha < insert_alpha) or lies behind the observed surface.
+    All (h,w) -> (h,w) bool."""
+    h, w = depth.shape
+    grid = torch.zeros(h, w, dtype=torch.bool, device=depth.device)
+    s = cfg.insert_stride
+    grid[s // 2::s, s // 2::s] = True
+    tol = torch.clamp_min(cfg.insert_behind_rel * depth, cfg.insert_behind_abs)
+    empty = render_alpha < cfg.insert_alpha
+    behind = (render_depth > 0) & (render_depth > depth + tol)
+    return grid & keep & (depth > 0) & (empty | behind)
+
+
+class Mapper:
+    """Owns nothing but references: the map, the uncertainty model, intrinsics at mapping res."""
+
+    def __init__(self, gmap: GaussianMap, uncertainty, K_map: Tensor, width: int, height: int,
+                 cfg: MappingConfig, perm: PermanenceConfig, ablation: AblationConfig,
+                 backend: str = "auto", seed: int = 0) -> None:
+        self.map = gmap
+        self.unc = uncertainty
+        self.K = K_map
+        self.w, self.h = int(width), int(height)
+        self.cfg, self.perm, self.ablation = cfg, perm, ablation
+        self.backend = backend
+        self.rng = random.Random(seed)
+        self.num_keyframes_mapped = 0
+        self.stats = {"inserted": 0, "skipped_insertions": 0, "decayed": 0, "densified": 0,
+                      "pruned": 0}
+
+    # ------------------------------------------------------------------ (1) + (2) insertion
+    def insert(self, kf: Keyframe) -> dict:
+        """Gate (M_keep + fail-closed skip) and insert Gaussians from the keyframe."""
+        with torch.no_grad():
+            r = render_map(self.map, kf.pose_c2w, self.K, self.w, self.h, self.backend)
+        valid = kf.depth > 0
+        map_empty = len(self.map) == 0
+        if self.ablation.insertion_gating:
+            # The map is seeded from the first keyframe: its posterior comes from a not yet
+            # trained uncertainty model (meaningless), so only the semantic prior gates it.
+            p_gate = torch.zeros_like(kf.p) if map_empty else kf.p
+            keep = insertion_gate(p_gate, kf.m_sem.float() if kf.m_sem is not None else None,
+                                  self.perm.eta, self.perm.tau_ins, self.perm.insertion_dilation)
+            skip, reason = skip_insertion(keep, kf.p, valid, map_empty, self.perm)
+        else:
+            keep = torch.ones_like(valid)
+            skip, reason = (not bool(valid.any())), "gating off"
+        if skip:
+            self.stats["skipped_insertions"] += 1
+            return {"inserted": 0, "skipped": True, "reason": reason}
+        sel = insertion_candidates(kf.depth, keep, r.alpha.detach(), r.depth.detach(), self.cfg)
+        n = self.add_from_pixels(kf, sel)
+        return {"inserted": n, "skipped": False, "reason": reason}
+
+    def add_from_pixels(self, kf: Keyframe, sel: Tensor) -> int:
+        """Create one Gaussian per selected pixel (h,w) bool: centre from depth and pose, colour
+        from the image, isotropic scale = depth / f * grid step, opacity init_opacity."""
+        n = int(sel.sum())
+        if n == 0:
+            return 0
+        pts_cam = unproject(kf.depth, self.K.to(kf.depth))[sel]
+        pts = transform_points(kf.pose_c2w.to(pts_cam.dtype), pts_cam)
+        f = float(0.5 * (self.K[0, 0] + self.K[1, 1]))
+        scale = self.cfg.scale_factor * kf.depth[sel] / f * self.cfg.insert_stride
+        self.map.add(pts, kf.rgb[sel], scale, self.cfg.init_opacity)
+        self.stats["inserted"] += n
+        return n
+
+    # ------------------------------------------------------------------ (3) optimisation
+    def _frame_loss(self, kf: Keyframe, train_uncertainty: bool) -> Tensor:
+        cfg = self.cfg
+        r = render_map(self.map, kf.pose_c2w, self.K, self.w, self.h, self.backend)
+        color = r.color
+        l1 = (color - kf.rgb).abs().mean(-1)
+        l_rgb = (1 - cfg.ssim_weight) * l1
+        if cfg.ssim_weight > 0:
+            l_rgb = l_rgb + cfg.ssim_weight * (1 - _ssim_map(color, kf.rgb)) / 2
+        valid = kf.depth > 0
+        l_depth = torch.where(valid, (r.depth * r.alpha - kf.depth).abs(), torch.zeros_like(l1))
+        if kf.feats is not None:
+            kf.beta = self.unc.predict(kf.feats, (self.h, self.w))
+        omega = mapping_weight(kf.beta, kf.p, cfg, self.perm)
+        a = cfg.color_depth_mix
+        loss = (omega * (a * l_rgb + (1 - a) * l_depth)).mean()
+        if train_uncertainty and kf.feats is not None:
+            for _ in range(cfg.uncertainty_steps):
+                lu = self.unc.loss(kf.feats, color.detach(), kf.rgb, r.depth.detach(), kf.depth,
+                                   r.alpha.detach())
+                self.unc.step(lu)
+        return loss
+
+    def _optimizer(self) -> torch.optim.Optimizer:
+        c = self.cfg
+        m = self.map
+        return torch.optim.Adam([
+            {"params": [m.means], "lr": c.lr_means},
+            {"params": [m.log_scales], "lr": c.lr_log_scales},
+            {"params": [m.quats], "lr": c.lr_quats},
+            {"params": [m.opacity_logits], "lr": c.lr_opacity},
+            {"params": [m.colors], "lr": c.lr_colors},
+        ], eps=1e-15)
+
+    def optimise(self, keyframes: list[Keyframe], iterations: int, train_uncertainty: bool = True,
+                 densify: bool = True) -> float:
+        """Adam on the map over ``iterations`` random keyframes of ``keyframes`` (poses fixed).
+        Densify/prune every ``densify_every`` iterations. Returns the last loss."""
+        if len(self.map) == 0 or not keyframes or iterations <= 0:
+            return math.nan
+        cfg = self.cfg
+        opt = self._optimizer()
+        grad_acc = torch.zeros(len(self.map), device=self.map.device)
+        n_acc = 0
+        last = math.nan
+        for it in range(iterations):
+            kf = keyframes[-1] if it == 0 else self.rng.choice(keyframes)
+            opt.zero_grad(set_to_none=True)
+            loss = self._frame_loss(kf, train_uncertainty)
+            loss.backward()
+            if self.map.means.grad is not None:
+                grad_acc += self.map.means.grad.detach().norm(dim=1)
+                n_acc += 1
+            opt.step()
+            with torch.no_grad():
+                self.map.quats.data = F.normalize(self.map.quats.data, dim=1)
+            last = float(loss.detach())
+            if densify and (it + 1) % cfg.densify_every == 0 and it + 1 < iterations:
+                self.densify_and_prune(grad_acc / max(n_acc, 1))
+                opt = self._optimizer()
+                grad_acc = torch.zeros(len(self.map), device=self.map.device)
+                n_acc = 0
+        return last
+
+    def densify_and_prune(self, grad_norm: Tensor) -> None:
+        cfg = self.cfg
+        self.stats["densified"] += self.map.densify(grad_norm, cfg.densify_grad,
+                                                    cfg.densify_max_scale, cfg.max_gaussians,
+                                                    cfg.densify_max_fraction)
+        self.stats["pruned"] += self.map.prune(cfg.prune_opacity, cfg.prune_max_scale)
+
+    # ------------------------------------------------------------------ (4) cleanup
+    def cleanup(self, keyframes: list[Keyframe]) -> int:
+        """Gaussian-level post-cleanup over a bounded set of keyframes: evidence h^obs, h^dyn ->
+        candidates -> alpha <- max(rho alpha, alpha_min). Returns the number decayed."""
+        if not self.ablation.opacity_decay or len(self.map) == 0 or not keyframes:
+            return 0
+        pc = self.perm
+        with torch.no_grad():
+            poses = torch.stack([k.pose_c2w for k in keyframes]).to(self.map.device)
+            depths = torch.stack([k.depth for k in keyframes])
+            posts = torch.stack([k.p for k in keyframes])
+            obs, dyn = gaussian_dynamic_evidence(
+                self.map.means.detach(), poses, depths, posts, self.K.to(self.map.device),
+                depth_rel=pc.cleanup_depth_rel, depth_abs=pc.cleanup_depth_abs,
+                dyn_threshold=pc.cleanup_dyn_threshold)
+            op = self.map.opacity
+            cand = cleanup_candidates(obs, dyn, op, min_obs=pc.cleanup_min_obs,
+                                      min_dyn=pc.cleanup_min_dyn, min_ratio=pc.cleanup_min_ratio,
+                                      min_opacity=pc.cleanup_min_opacity)
+            new = decay_opacity(op, cand, pc.rho, pc.alpha_min, pc.cleanup_max_fraction,
+                                ratio=dynamic_ratio(obs, dyn))
+            n = int((new < op).sum())
+            if n:
+                self.map.set_opacity(new)
+        self.stats["decayed"] += n
+        return n
+
+    # ------------------------------------------------------------------ keyframe / final
+    def map_keyframe(self, kf: Keyframe, window: list[Keyframe], evidence: list[Keyframe]) -> dict:
+        """Everything a keyframe triggers, in the paper's order: gate + insert, optimise the
+        window (+ train the uncertainty model), cleanup."""
+        info = self.insert(kf)
+        iters = self.cfg.first_iterations if self.num_keyframes_mapped == 0 else self.cfg.iterations
+        info["loss"] = self.optimise(window, iters)
+        self.num_keyframes_mapped += 1
+        info["decayed"] = 0
+        if self.num_keyframes_mapped % self.cfg.cleanup_every == 0:
+            info["decayed"] = self.cleanup(evidence)
+        return info
+
+    def refine(self, keyframes: list[Keyframe], evidence: list[Keyframe]) -> dict:
+        """Global refinement over all keyframes (poses fixed, no uncertainty training, no
+        densification), then a final cleanup."""
+        iters = min(self.cfg.final_max_iterations,
+                    self.cfg.final_iterations_per_keyframe * len(keyframes))
+        loss = self.optimise(keyframes, iters, train_uncertainty=False, densify=False)
+        self.map.prune(self.cfg.prune_opacity, self.cfg.prune_max_scale)
+        return {"iterations": iters, "loss": loss, "decayed": self.cleanup(evidence)}

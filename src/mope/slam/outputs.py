@@ -1,0 +1,210 @@
+"""Everything ``mope run --out DIR`` writes (docs/ARCHITECTURE.md "Outputs of mope run"):
+
+config.json, traj_est.txt (TUM, every frame, flushed as it goes), map.ply (3DGS layout),
+metrics.json, timing.json, images/ (posterior / uncertainty overlays, render | input, trajectory).
+
+Ghost metric decision: the final map is rendered at the ESTIMATED poses of the evaluated frames
+(the map is built in, and consistent with, the estimated frame; rendering at ground-truth poses
+would mix tracking error into a measure of map cleanliness). The ever-covered masks themselves
+are computed from the ground-truth background depth with the ground-truth poses (mope.eval).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import resource
+from pathlib import Path
+
+import numpy as np
+import torch
+
+MONOCULAR_MESSAGE = ("mope run needs a depth prior (sensor depth or --depth-prior DIR); "
+                     "monocular depth estimation is not available yet")
+
+
+class TrajectoryWriter:
+    """TUM trajectory written line by line and flushed, so an interrupted run keeps it."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        self._f = open(self.path, "w")
+        self._f.write("# timestamp tx ty tz qx qy qz qw\n")
+        self._f.flush()
+
+    def write(self, timestamp: float, pose_c2w: np.ndarray) -> None:
+        from mope.data.io import format_tum_line
+
+        self._f.write(format_tum_line(float(timestamp), _orthonormalise(pose_c2w)) + "\n")
+        self._f.flush()
+
+    def close(self) -> None:
+        if not self._f.closed:
+            self._f.close()
+
+
+def _orthonormalise(T: np.ndarray) -> np.ndarray:
+    """Project the rotation block onto SO(3) (float32 round-off on long runs)."""
+    T = np.array(T, dtype=np.float64)
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    R = U @ Vt
+    if np.linalg.det(R) < 0:
+        U[:, -1] *= -1
+        R = U @ Vt
+    T[:3, :3] = R
+    return T
+
+
+def peak_rss_mb() -> float:
+    """Peak resident set size of this process in MiB (Linux ru_maxrss is in KiB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def json_safe(x):
+    """Replace non-finite floats by None and numpy scalars by Python ones (strict JSON)."""
+    if isinstance(x, dict):
+        return {k: json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [json_safe(v) for v in x]
+    if isinstance(x, (np.floating, np.integer)):
+        x = x.item()
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def write_json(path: Path, data: dict) -> None:
+    Path(path).write_text(json.dumps(json_safe(data), indent=2) + "\n")
+
+
+def timing_summary(system, frames: int, finish_ms: float | None, wall_s: float) -> dict:
+    n = max(frames, 1)
+    ms = {k: v / n for k, v in system.totals.items()}
+    out = {"ms_per_frame": ms, "peak_rss_mb": peak_rss_mb(), "num_gaussians": len(system.map),
+           "frames": frames, "keyframes": len(system.keyframes), "lost_frames": system.lost_frames,
+           "filter_share": ms["filter"] / ms["total"] if ms["total"] > 0 else None,
+           "fps": frames / wall_s if wall_s > 0 else None, "wall_s": wall_s,
+           "finish_ms": finish_ms, "device": str(system.device)}
+    if system.device.type == "cuda":
+        out["peak_gpu_mb"] = torch.cuda.max_memory_allocated() / 2**20
+    return out
+
+
+# ------------------------------------------------------------------ images
+
+
+def _u8(img: np.ndarray) -> np.ndarray:
+    return np.clip(np.rint(np.asarray(img, dtype=np.float32) * 255), 0, 255).astype(np.uint8)
+
+
+def overlay(rgb: np.ndarray, score: np.ndarray, cmap: str = "inferno", strength: float = 0.6
+            ) -> np.ndarray:
+    """rgb (H,W,3) in [0,1] blended with a colour-mapped score (H,W) in [0,1]."""
+    import matplotlib
+
+    col = matplotlib.colormaps[cmap](np.clip(score, 0, 1))[..., :3]
+    a = strength * np.clip(score, 0, 1)[..., None] + 0.15
+    return np.clip((1 - a) * rgb + a * col, 0, 1)
+
+
+def write_overlays(folder: Path, index: int, rgb: np.ndarray, p: np.ndarray, beta: np.ndarray
+                   ) -> None:
+    """images/posterior_<i>.png and images/uncertainty_<i>.png (beta mapped 0.1..2 -> 0..1)."""
+    import imageio.v3 as iio
+
+    folder.mkdir(parents=True, exist_ok=True)
+    iio.imwrite(folder / f"posterior_{index:05d}.png", _u8(overlay(rgb, p)))
+    b = (np.asarray(beta) - 0.1) / 1.9
+    iio.imwrite(folder / f"uncertainty_{index:05d}.png", _u8(overlay(rgb, b, "viridis")))
+
+
+def write_side_by_side(folder: Path, index: int, render: np.ndarray, image: np.ndarray) -> None:
+    import imageio.v3 as iio
+
+    folder.mkdir(parents=True, exist_ok=True)
+    iio.imwrite(folder / f"render_{index:05d}.png", _u8(np.concatenate([render, image], 1)))
+
+
+# ------------------------------------------------------------------ metrics
+
+
+def compute_metrics(system, seq, est: dict[int, np.ndarray], timestamps: dict[int, float],
+                    gt: dict[int, np.ndarray], out: Path, cfg, sample_frames: list[int]) -> dict:
+    """metrics.json content. ``est``/``gt``/``timestamps`` are keyed by sequence position."""
+    from mope import eval as ev
+
+    m: dict = {"num_gaussians": len(system.map), "frames": len(est),
+               "keyframes": len(system.keyframes), "lost_frames": system.lost_frames,
+               "method": cfg.method, "mapping_stats": dict(system.mapper.stats)}
+    depth_is_metric = cfg.depth_source == "sensor" and cfg.depth_prior is None
+    align = "se3" if depth_is_metric else "sim3"
+    m["ate_align"] = align
+    m["ate_rmse_m"] = None
+    keys = sorted(k for k in est if k in gt)
+    if len(keys) >= 3:
+        try:
+            res = ev.evaluate_trajectory(
+                (np.array([timestamps[k] for k in keys]), np.stack([est[k] for k in keys])),
+                (np.array([timestamps[k] for k in keys]), np.stack([gt[k] for k in keys])),
+                align=align, max_diff=0.02)
+            m.update({k: v for k, v in ev.result_to_json(res).items() if not isinstance(v, dict)})
+            m["rpe"] = {k: v for k, v in ev.result_to_json(res).items() if isinstance(v, dict)}
+            ev.plot_trajectory(res, out / "images" / "trajectory.png",
+                               title=f"{cfg.method}: ATE {res['ate_rmse_m'] * 100:.2f} cm")
+        except Exception as e:  # evo raises its own GeometryException on degenerate input
+            m["ate_error"] = f"{type(e).__name__}: {e}"
+    else:
+        m["ate_error"] = "no ground truth" if not gt else "fewer than 3 poses"
+
+    # rendering metrics at every eval_every-th frame and the keyframes, at the estimated poses
+    kf_idx = {k.index for k in system.keyframes.keyframes}
+    positions = sorted(set(range(0, len(est), max(cfg.eval_every, 1))) | (kf_idx & set(est))
+                       | (set(sample_frames) & set(est)))
+    renders, images, masks, bgs, bg_depths, gt_poses = [], [], [], [], [], []
+    psnrs, ssims, lpipss = [], [], []
+    lpips_reason = None
+    for i in positions:
+        fr = seq[i]
+        r = system.render(est[i]).color.clamp(0, 1).cpu().numpy()
+        renders.append(r)
+        images.append(fr.rgb)
+        psnrs.append(ev.psnr(r, fr.rgb))
+        ssims.append(ev.ssim(r, fr.rgb))
+        if lpips_reason is None:
+            val, reason = ev.lpips(r, fr.rgb) if min(r.shape[:2]) >= 32 else (None, "image < 32 px")
+            if val is None:
+                lpips_reason = reason
+            else:
+                lpipss.append(val)
+        masks.append(fr.dynamic_mask)
+        ex = fr.extras or {}
+        bgs.append(ex.get("background_rgb"))
+        bg_depths.append(ex.get("background_depth"))
+        gt_poses.append(fr.pose_c2w)
+        if i in sample_frames:
+            write_side_by_side(out / "images", i, r, fr.rgb)
+    m["psnr_db"] = float(np.mean(psnrs)) if psnrs else None
+    m["ssim"] = float(np.mean(ssims)) if ssims else None
+    m["lpips"] = float(np.mean(lpipss)) if lpipss else None
+    if not lpipss:
+        m["lpips_unavailable"] = lpips_reason or "no frames"
+    m["render_frames"] = len(positions)
+    for key in ("bg_psnr_db", "bg_mae", "tail_bg_psnr_db", "tail_bg_mae", "ghost_psnr_db",
+                "ghost_mae"):
+        m.setdefault(key, None)
+    if renders and all(x is not None for x in masks):
+        bm = ev.background_metrics(renders, images, [np.asarray(x, bool) for x in masks])
+        m.update({k: bm[k] for k in ("bg_psnr_db", "bg_mae", "tail_bg_psnr_db", "tail_bg_mae")})
+    else:
+        m["bg_unavailable"] = "the data has no dynamic masks"
+    have_ghost = renders and all(x is not None for x in bgs) and \
+        all(x is not None for x in bg_depths) and all(x is not None for x in gt_poses) and \
+        all(x is not None for x in masks)
+    if have_ghost:
+        covered = ev.ever_covered_masks(bg_depths, gt_poses, [np.asarray(x, bool) for x in masks],
+                                        seq.intrinsics.K)
+        gm = ev.ghost_metrics(renders, bgs, covered)
+        m.update(gm)
+    else:
+        m["ghost_unavailable"] = "the data has no clean background / masks / ground truth"
+    return m

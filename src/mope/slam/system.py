@@ -1,0 +1,254 @@
+"""The orchestrator: one call of ``System.process`` is one iteration of the paper's Algorithm 1
+(DESIGN.md section 2). Each line is a call into one module:
+
+    read -> predict pose (constant velocity) -> render map at the prediction
+    -> beta_t (uncertainty model) -> w_t, m_t (+ semantic prior) -> warp + fuse (predicted pose)
+    -> track with (1 - p_t) w_t -> re-fuse with the tracked pose, commit
+    -> keyframe? -> gate / insert / map / train uncertainty / cleanup
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from mope.data import DataError, Frame, Intrinsics
+from mope.permanence import (PosteriorState, measurement, semantic_evidence, tracking_weight)
+from mope.slam.config import SlamConfig, resolve
+from mope.slam.gaussians import GaussianMap, render_map
+from mope.slam.keyframes import Keyframe, KeyframeManager
+from mope.slam.mapper import Mapper
+from mope.slam.tracker import Tracker, TrackResult
+
+STAGES = ("uncertainty", "filter", "tracking", "mapping", "total")
+
+
+def pick_device(name: str) -> torch.device:
+    """auto -> cuda when available, else cpu; cuda without a GPU is an error."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ValueError("SlamConfig.device is 'cuda' but torch.cuda.is_available() is False")
+    return torch.device(name)
+
+
+@dataclass
+class FrameResult:
+    index: int
+    pose_c2w: np.ndarray
+    """(4,4) float64 estimated camera-to-world pose."""
+    p: Tensor
+    """(H,W) dynamic posterior p_t."""
+    beta: Tensor
+    """(H,W) uncertainty beta_t."""
+    lost: bool
+    is_keyframe: bool
+    timings: dict = field(default_factory=dict)
+    """ms per stage (uncertainty, filter, tracking, mapping, total)."""
+    info: dict = field(default_factory=dict)
+
+
+class ConstantVelocity:
+    """Pose prediction T_t = T_{t-1} (T_{t-2}^-1 T_{t-1}) (identity before two poses exist)."""
+
+    def __init__(self) -> None:
+        self.prev: Tensor | None = None
+        self.last: Tensor | None = None
+
+    def predict(self) -> Tensor:
+        if self.last is None:
+            return torch.eye(4, dtype=torch.float64)
+        if self.prev is None:
+            return self.last.clone()
+        return self.last @ (torch.linalg.inv(self.prev) @ self.last)
+
+    def update(self, pose: Tensor) -> None:
+        self.prev, self.last = self.last, pose.detach().to(torch.float64).cpu().clone()
+
+
+def _resize(x: Tensor, hw: tuple[int, int]) -> Tensor:
+    """Area-resize (H,W) or (H,W,C) to hw."""
+    if tuple(x.shape[:2]) == tuple(hw):
+        return x
+    t = x[None, None] if x.dim() == 2 else x.permute(2, 0, 1)[None]
+    y = F.interpolate(t.float(), size=hw, mode="area")[0]
+    return y[0] if x.dim() == 2 else y.permute(1, 2, 0)
+
+
+def _resize_depth(d: Tensor, hw: tuple[int, int]) -> Tensor:
+    """Area-resize a depth map averaging only valid (> 0) pixels."""
+    if tuple(d.shape) == tuple(hw):
+        return d
+    v = (d > 0).float()
+    s = _resize(d * v, hw)
+    n = _resize(v, hw)
+    return torch.where(n > 0.5, s / n.clamp_min(1e-6), torch.zeros_like(s))
+
+
+class _Timer:
+    def __init__(self, sync: bool) -> None:
+        self.sync = sync
+        self.ms: dict[str, float] = {k: 0.0 for k in STAGES}
+        self._t = 0.0
+
+    def start(self) -> None:
+        if self.sync:
+            torch.cuda.synchronize()
+        self._t = time.perf_counter()
+
+    def lap(self, stage: str) -> None:
+        if self.sync:
+            torch.cuda.synchronize()
+        now = time.perf_counter()
+        self.ms[stage] += (now - self._t) * 1000
+        self._t = now
+
+
+class System:
+    """MoPe SLAM (or the memoryless baseline) on one sequence."""
+
+    def __init__(self, cfg: SlamConfig, intrinsics: Intrinsics,
+                 device: torch.device | str | None = None) -> None:
+        from mope.uncertainty import (UncertaintyModel, make_extractor, make_semantic_prior)
+
+        self.cfg = cfg = resolve(cfg)
+        self.device = torch.device(device) if device is not None else pick_device(cfg.device)
+        torch.manual_seed(cfg.seed)
+        self.intr = intrinsics
+        self.H, self.W = intrinsics.height, intrinsics.width
+        self.K = torch.tensor(intrinsics.K, dtype=torch.float32, device=self.device)
+        s = cfg.mapping.resolution_scale
+        mi = intrinsics.scaled(s, s)
+        self.hw_map = (mi.height, mi.width)
+        # exact scale factors of the rounded mapping size (pixel-centre convention)
+        self.K_map = torch.tensor(intrinsics.scaled(mi.width / self.W, mi.height / self.H).K,
+                                  dtype=torch.float32, device=self.device)
+        self.backend = cfg.render_backend
+        self.map = GaussianMap(self.device)
+        self.extractor = make_extractor(cfg.uncertainty, self.device)
+        self.uncertainty = UncertaintyModel(cfg.uncertainty, self.device)
+        use_sem = cfg.ablation.semantic_prior and cfg.semantic.kind != "none"
+        self.semantic = (make_semantic_prior(cfg.semantic.kind, cfg.semantic.folder,
+                                             cfg=cfg.semantic) if use_sem else None)
+        self.posterior = PosteriorState(cfg.permanence, self.K, self.H, self.W, self.device)
+        self.motion = ConstantVelocity()
+        self.tracker = Tracker(cfg.tracking)
+        self.keyframes = KeyframeManager(cfg.keyframes)
+        self.mapper = Mapper(self.map, self.uncertainty, self.K_map, mi.width, mi.height,
+                             cfg.mapping, cfg.permanence, cfg.ablation, self.backend, cfg.seed)
+        self.frames = 0
+        self.lost_frames = 0
+        self.totals = {k: 0.0 for k in STAGES}
+        self._sync = self.device.type == "cuda"
+
+    # ------------------------------------------------------------------ per frame
+    def _read(self, frame: Frame) -> tuple[Tensor, Tensor]:
+        if frame.depth is None:
+            raise DataError(f"frame {frame.index}: no depth prior (sensor depth or a depth-prior "
+                            f"folder is required)")
+        if frame.rgb.shape[:2] != (self.H, self.W):
+            raise DataError(f"frame {frame.index}: image {frame.rgb.shape[1]}x"
+                            f"{frame.rgb.shape[0]} != intrinsics {self.W}x{self.H}")
+        rgb = torch.from_numpy(np.ascontiguousarray(frame.rgb, dtype=np.float32)).to(self.device)
+        d = torch.from_numpy(np.ascontiguousarray(frame.depth, dtype=np.float32)).to(self.device)
+        d = torch.where(torch.isfinite(d) & (d > 0), d, torch.zeros_like(d))
+        return rgb, d
+
+    def _semantic(self, rgb: Tensor, frame: Frame) -> tuple[Tensor | None, Tensor | None]:
+        """(d_sem, M_sem) from the person prior, or (None, None) when it is off."""
+        if self.semantic is None:
+            return None, None
+        from mope.uncertainty import person_mask
+
+        q = torch.as_tensor(self.semantic.person_probability(rgb, frame_index=frame.index),
+                            dtype=torch.float32, device=self.device)
+        pc = self.cfg.permanence
+        return (semantic_evidence(q, pc.sem_floor, pc.sem_threshold),
+                person_mask(q, self.cfg.semantic.mask_threshold))
+
+    def process(self, frame: Frame) -> FrameResult:
+        """One iteration of Algorithm 1."""
+        cfg = self.cfg
+        tm = _Timer(self._sync)
+        tm.start()
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            rgb, depth = self._read(frame)                                           # 1 read
+            first = len(self.map) == 0
+            pose_pred = self.motion.predict().to(self.device)                        # 2 predict
+            render = render_map(self.map, pose_pred, self.K, self.W, self.H, self.backend)
+            tm.lap("tracking")
+            feats = self.extractor(rgb)                                               # 3 beta_t
+            beta = self.uncertainty.predict(feats, (self.H, self.W))
+            d_sem, m_sem = self._semantic(rgb, frame)
+            tm.lap("uncertainty")
+            m, w = measurement(beta, d_sem, cfg.permanence.w_min)                     # 3 m_t
+            p_pred = self.posterior.fuse(m, depth, pose_pred)                        # 4 warp+fuse
+            weight = tracking_weight(p_pred, w)                                      # 5 weights
+            tm.lap("filter")
+            if first:
+                track = TrackResult(pose_pred.to(torch.float64), False, "first frame", 0.0, 1.0,
+                                    (1.0, 0.0), 0)
+            else:
+                track = self.tracker.track(rgb, depth, weight, render.color, render.depth,  # 5 track
+                                           render.alpha, self.K, pose_pred)
+            pose = track.pose_c2w.to(self.device)
+            tm.lap("tracking")
+            p = self.posterior.fuse(m, depth, pose)                                  # 5 re-fuse
+            self.posterior.commit()
+            tm.lap("filter")
+            # map overlap over the pixels that could be mapped (depth holes never fill)
+            valid = depth > 0
+            overlap = 0.0 if first or not bool(valid.any()) else \
+                float((render.alpha[valid] > 0.5).float().mean())
+            is_kf, kf_reason = (False, "lost") if track.lost else \
+                self.keyframes.is_keyframe(frame.index, pose, overlap)              # 6 keyframe?
+        map_info: dict = {}
+        if is_kf:
+            kf = self._make_keyframe(frame.index, pose, rgb, depth, p, beta, feats, m_sem)
+            self.keyframes.add(kf)
+            map_info = self.mapper.map_keyframe(kf, self.keyframes.window(),        # 6 map
+                                                self.keyframes.evidence_set())
+        tm.lap("mapping")
+        self.motion.update(pose)
+        tm.ms["total"] = (time.perf_counter() - t0) * 1000
+        self.frames += 1
+        self.lost_frames += int(track.lost)
+        for k in STAGES:
+            self.totals[k] += tm.ms[k]
+        info = {"track_reason": track.reason, "residual": track.residual,
+                "valid_fraction": track.valid_fraction, "keyframe_reason": kf_reason,
+                "overlap": overlap, "num_gaussians": len(self.map), **map_info}
+        return FrameResult(frame.index, pose.detach().cpu().numpy().astype(np.float64), p, beta,
+                           track.lost, is_kf, dict(tm.ms), info)
+
+    def _make_keyframe(self, index, pose, rgb, depth, p, beta, feats, m_sem) -> Keyframe:
+        hw = self.hw_map
+        return Keyframe(index=index, pose_c2w=pose.to(torch.float64).clone(),
+                        rgb=_resize(rgb, hw).contiguous(), depth=_resize_depth(depth, hw),
+                        p=_resize(p, hw), beta=_resize(beta, hw), feats=feats,
+                        m_sem=None if m_sem is None else _resize(m_sem.float(), hw) > 0.5)
+
+    def finish(self) -> dict:
+        """Global refinement over all keyframes (poses fixed) and the final cleanup."""
+        t0 = time.perf_counter()
+        info = self.mapper.refine(self.keyframes.keyframes, self.keyframes.evidence_set())
+        info["ms"] = (time.perf_counter() - t0) * 1000
+        if self.semantic is not None:
+            self.semantic.close()
+        return info
+
+    # ------------------------------------------------------------------ helpers for outputs
+    def render(self, pose_c2w, full_resolution: bool = True):
+        """Render the current map (no grad) at a pose (4,4) at input (or mapping) resolution."""
+        pose = torch.as_tensor(np.asarray(pose_c2w), dtype=torch.float64, device=self.device)
+        with torch.no_grad():
+            if full_resolution:
+                return render_map(self.map, pose, self.K, self.W, self.H, self.backend)
+            return render_map(self.map, pose, self.K_map, self.hw_map[1], self.hw_map[0],
+                              self.backend)

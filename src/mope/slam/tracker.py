@@ -1,0 +1,318 @@
+"""Frame-to-model tracking: weighted dense Gauss-Newton (LM-damped) alignment of the current RGB-D
+frame against the map rendered at the predicted pose, coarse to fine.
+
+Classic DVO / KinectFusion-style analytic Gauss-Newton rather than autograd through the
+rasteriser: the map is rendered ONCE per frame at the constant-velocity prediction; each current
+pixel u with depth D_t(u) is back-projected, moved by the incremental transform T (current camera
+-> render camera), projected, and the render's colour / depth and their image gradients are
+sampled there. Residuals (normalised by sigma_I, sigma_D):
+
+    r_I = a I_t(u) + b - I_r(pi(X'))          (affine exposure a, b solved jointly)
+    r_D = D_r(pi(X')) - X'_z                   (only where the render is opaque)
+
+Jacobians wrt a left perturbation xi = (rho, phi) of T (geometry.py convention):
+dX'/dxi = [I, -[X']_x]. Per-pixel weights: (1 - p_t) w_t (the paper's omega~_t) x Huber x validity.
+The tracked camera-to-world pose is T_pred_c2w @ T.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from mope.geometry import se3_exp
+from mope.slam.config import TrackingConfig
+
+
+@dataclass
+class TrackResult:
+    pose_c2w: Tensor
+    """(4,4) float64 tracked camera-to-world pose (the prediction when ``lost``)."""
+    lost: bool
+    reason: str
+    residual: float
+    """Final weighted mean squared normalised residual."""
+    valid_fraction: float
+    exposure: tuple[float, float]
+    iterations: int
+    info: dict = field(default_factory=dict)
+
+
+def to_gray(rgb: Tensor) -> Tensor:
+    """(H,W,3) -> (H,W) luma (ITU-R 601)."""
+    return rgb[..., 0] * 0.299 + rgb[..., 1] * 0.587 + rgb[..., 2] * 0.114
+
+
+def _gradients(img: Tensor) -> tuple[Tensor, Tensor]:
+    """Central differences (H,W) -> (gx, gy) in units per pixel, zero on the border.
+    (Written out: a 3-line difference is clearer than a kornia kernel-normalisation flag.)"""
+    gx = torch.zeros_like(img)
+    gy = torch.zeros_like(img)
+    gx[:, 1:-1] = 0.5 * (img[:, 2:] - img[:, :-2])
+    gy[1:-1, :] = 0.5 * (img[2:, :] - img[:-2, :])
+    return gx, gy
+
+
+def _pool(x: Tensor) -> Tensor:
+    return F.avg_pool2d(x[None, None], 2)[0, 0]
+
+
+def _pool_valid(value: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
+    """2x2 average of ``value`` over its valid entries; a coarse pixel is valid if any was."""
+    v = valid.float()
+    s = _pool(value * v)
+    n = _pool(v)
+    return torch.where(n > 0, s / n.clamp_min(1e-12), torch.zeros_like(s)), n > 0
+
+
+def _min_pool3(x: Tensor) -> Tensor:
+    """3x3 erosion of a (H,W) map (keeps only pixels whose neighbourhood is valid)."""
+    return -F.max_pool2d(-x[None, None], 3, stride=1, padding=1)[0, 0]
+
+
+@dataclass
+class _Level:
+    gray: Tensor  # current frame (H,W)
+    depth: Tensor  # current frame (H,W), 0 = invalid
+    weight: Tensor  # (1 - p) w on the current frame (H,W)
+    maps: Tensor  # (1, 7, H, W): render gray, gx, gy, render depth, dgx, dgy, depth-valid
+    photo_valid: Tensor  # (1, 1, H, W) render opacity valid (eroded)
+    K: Tensor  # (3,3)
+
+
+def _build_pyramid(gray, depth, weight, r_gray, r_depth, r_alpha, K, cfg: TrackingConfig):
+    levels = []
+    valid_d = depth > 0
+    r_valid = r_alpha > cfg.alpha_valid
+    r_dvalid = r_valid & (r_depth > 0)
+    n_levels = 1
+    while n_levels < cfg.pyramid_levels and (gray.shape[1] >> n_levels) >= cfg.min_level_width:
+        n_levels += 1
+    for lvl in range(n_levels):
+        if lvl > 0:
+            gray, weight = _pool(gray), _pool(weight)
+            depth, valid_d = _pool_valid(depth, valid_d)
+            r_gray = _pool(r_gray)
+            r_depth, r_dvalid = _pool_valid(r_depth, r_dvalid)
+            r_valid = _pool(r_valid.float()) > 0.99
+            K = K.clone()
+            K[:2] *= 0.5
+        gx, gy = _gradients(r_gray)
+        dgx, dgy = _gradients(r_depth)
+        # no depth residual across depth discontinuities (silhouettes blend fore/background)
+        smooth = (dgx.abs() + dgy.abs()) < cfg.depth_edge_rel * r_depth.clamp_min(1e-3)
+        dv = _min_pool3((r_dvalid & smooth).float())
+        pv = _min_pool3(r_valid.float())
+        maps = torch.stack([r_gray, gx, gy, r_depth, dgx, dgy, dv])[None]
+        levels.append(_Level(gray, depth * valid_d, weight, maps, pv[None, None], K))
+    return levels[::-1]  # coarsest first
+
+
+def _sample(maps: Tensor, uv: Tensor) -> Tensor:
+    """Bilinear sample (1,C,H,W) at pixel coordinates uv (N,2) (centres at +0.5) -> (C,N);
+    outside the image gives 0."""
+    H, W = maps.shape[-2:]
+    grid = torch.stack([2 * uv[:, 0] / W - 1, 2 * uv[:, 1] / H - 1], -1)[None, None]
+    return F.grid_sample(maps, grid, mode="bilinear", padding_mode="zeros",
+                         align_corners=False)[0, :, 0]
+
+
+def _huber(r: Tensor, k: float) -> Tensor:
+    a = r.abs()
+    return torch.where(a <= k, torch.ones_like(a), k / a.clamp_min(1e-12))
+
+
+def _normal_equations(lvl: _Level, T: Tensor, ab: Tensor, cfg: TrackingConfig):
+    """Build H (8,8), g (8,), chi2, total weight, #valid for the current estimate."""
+    H_img, W_img = lvl.gray.shape
+    K = lvl.K
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    vmask = (lvl.depth > 0) & (lvl.weight > 0)
+    idx = vmask.reshape(-1).nonzero()[:, 0]
+    dev, dt = lvl.gray.device, lvl.gray.dtype
+    if idx.numel() == 0:
+        return None
+    v = torch.div(idx, W_img, rounding_mode="floor")
+    u = idx - v * W_img
+    z = lvl.depth.reshape(-1)[idx]
+    X = torch.stack([((u + 0.5) - cx) / fx * z, ((v + 0.5) - cy) / fy * z, z], -1)
+    Xp = X @ T[:3, :3].T + T[:3, 3]
+    x, y, zp = Xp.unbind(-1)
+    front = zp > 1e-3
+    zs = torch.where(front, zp, torch.ones_like(zp))
+    uv = torch.stack([fx * x / zs + cx, fy * y / zs + cy], -1)
+    s = _sample(lvl.maps, uv)
+    pv = _sample(lvl.photo_valid, uv)[0]
+    inside = front & (uv[:, 0] >= 0.5) & (uv[:, 0] <= W_img - 0.5) & (uv[:, 1] >= 0.5) & \
+        (uv[:, 1] <= H_img - 0.5)
+    valid_I = inside & (pv > 0.999)
+    valid_D = inside & (s[6] > 0.999)
+    base = lvl.weight.reshape(-1)[idx]
+    Ic = lvl.gray.reshape(-1)[idx]
+
+    # d pi / d X' (2x3 per point) and dX'/dxi = [I, -[X']x]
+    iz = 1.0 / zs
+    zero = torch.zeros_like(x)
+    du = torch.stack([fx * iz, zero, -fx * x * iz * iz], -1)  # (N,3)
+    dv_ = torch.stack([zero, fy * iz, -fy * y * iz * iz], -1)
+
+    def chain(row: Tensor) -> Tensor:  # (N,3) d/dX' -> (N,6) d/dxi
+        rx, ry, rz = row.unbind(-1)
+        # row . (-[X']x phi) = (X' x row) . phi
+        rot = torch.stack([y * rz - zp * ry, zp * rx - x * rz, x * ry - y * rx], -1)
+        return torch.cat([row, rot], -1)
+
+    gI = s[1][:, None] * du + s[2][:, None] * dv_  # d I_r / dX'
+    gD = s[4][:, None] * du + s[5][:, None] * dv_
+    gD = gD - torch.stack([zero, zero, torch.ones_like(x)], -1)  # minus dz'/dX'
+
+    sI = cfg.sigma_photo
+    sD = cfg.sigma_depth * zp.clamp_min(0.5) ** 2
+    a, b = ab[0], ab[1]
+    rI = (a * Ic + b - s[0]) / sI
+    rD = (s[3] - zp) / sD
+    JI = torch.cat([-chain(gI), Ic[:, None], torch.ones_like(Ic)[:, None]], -1) / sI
+    JD = torch.cat([chain(gD), torch.zeros_like(gD[:, :2])], -1) / sD[:, None]
+    if not cfg.exposure:
+        JI[:, 6:] = 0
+    wI = base * valid_I * _huber(rI, cfg.huber)
+    wD = cfg.depth_weight * base * valid_D * _huber(rD, cfg.huber)
+    rI = torch.where(valid_I, rI, torch.zeros_like(rI))
+    rD = torch.where(valid_D, rD, torch.zeros_like(rD))
+    J = torch.cat([JI, JD], 0)
+    w = torch.cat([wI, wD], 0)
+    r = torch.cat([rI, rD], 0)
+    Jw = J * w[:, None]
+    Hm = Jw.T @ J
+    g = Jw.T @ r
+    chi2 = (w * r * r).sum()
+    wsum = w.sum()
+    n_valid = int((valid_I | valid_D).sum())
+    return Hm.double(), g.double(), float(chi2), float(wsum), n_valid
+
+
+def _solve(Hn: Tensor, gn: Tensor, ab: Tensor, lam: float, cfg: TrackingConfig) -> Tensor | None:
+    """LM step of the normalised 8x8 system (exposure prior toward a = 1, b = 0)."""
+    A = Hn + lam * torch.diag(torch.diag(Hn).clamp_min(1e-9))
+    gn = gn.clone()
+    A[6, 6] += cfg.exposure_prior
+    A[7, 7] += cfg.exposure_prior
+    gn[6] += cfg.exposure_prior * (ab[0] - 1)
+    gn[7] += cfg.exposure_prior * ab[1]
+    if not cfg.exposure:
+        A[6:, :] = 0
+        A[:, 6:] = 0
+        A[6, 6] = A[7, 7] = 1
+        gn[6:] = 0
+    try:
+        delta = -torch.linalg.solve(A, gn)
+    except RuntimeError:
+        return None
+    return delta if bool(torch.isfinite(delta).all()) else None
+
+
+def align(gray: Tensor, depth: Tensor, weight: Tensor, r_gray: Tensor, r_depth: Tensor,
+          r_alpha: Tensor, K: Tensor, cfg: TrackingConfig) -> tuple[Tensor, Tensor, dict]:
+    """Dense alignment of the current frame to a render.
+
+    Args: gray, depth, weight (H,W) current frame (depth 0 = invalid; weight = (1-p) w);
+    r_gray, r_depth, r_alpha (H,W) render at the reference pose; K (3,3) at (H,W).
+    Returns: T (4,4) float64 current-camera -> render-camera, (a, b) exposure, info dict
+    (chi2 = weighted mean squared normalised residual, valid = #valid residual pixels at the
+    finest level, iterations).
+    """
+    dev = gray.device
+    f32 = torch.float32
+    gray, depth, weight = gray.detach(), depth.detach(), weight.detach()
+    r_gray, r_depth, r_alpha = r_gray.detach(), r_depth.detach(), r_alpha.detach()
+    depth = torch.where((depth > 0) & (depth < cfg.depth_max), depth, torch.zeros_like(depth))
+    levels = _build_pyramid(gray.to(f32), depth.to(f32), weight.to(f32), r_gray.to(f32),
+                            r_depth.to(f32), r_alpha.to(f32), K.to(dev, f32), cfg)
+    T = torch.eye(4, dtype=torch.float64, device=dev)
+    ab = torch.tensor([1.0, 0.0], dtype=torch.float64, device=dev)
+    iters = list(cfg.iterations)[-len(levels):] if len(levels) <= len(cfg.iterations) else \
+        [cfg.iterations[0]] * (len(levels) - len(cfg.iterations)) + list(cfg.iterations)
+    total_it = 0
+    for li, lvl in enumerate(levels):
+        ne = _normal_equations(lvl, T.to(f32), ab.to(f32), cfg)
+        lam = cfg.lm_damping
+        for _ in range(iters[li]):
+            if ne is None:
+                break
+            Hm, g, chi2, wsum, n_valid = ne
+            if wsum <= 0 or n_valid < 12:
+                break
+            delta = _solve(Hm / wsum, g / wsum, ab, lam, cfg)
+            if delta is None:
+                break
+            T_new = se3_exp(delta[:6]) @ T
+            ab_new = ab + delta[6:]
+            ne_new = _normal_equations(lvl, T_new.to(f32), ab_new.to(f32), cfg)
+            total_it += 1
+            # Levenberg-Marquardt: accept only steps that lower the mean weighted residual
+            if ne_new is not None and ne_new[3] > 0 and ne_new[2] / ne_new[3] <= chi2 / wsum:
+                T, ab, ne = T_new, ab_new, ne_new
+                lam = max(lam * 0.3, 1e-7)
+                if float(delta[:6].norm()) < cfg.convergence_eps:
+                    break
+            else:
+                lam *= 10.0
+                if lam > 1e4:
+                    break
+    # final residual at the finest level
+    ne = _normal_equations(levels[-1], T.to(f32), ab.to(f32), cfg)
+    info = {"chi2": float("inf"), "valid": 0, "iterations": total_it}
+    if ne is not None:
+        _, _, chi2, wsum, n_valid = ne
+        info = {"chi2": chi2 / max(wsum, 1e-12), "valid": n_valid, "iterations": total_it}
+    return T, ab, info
+
+
+class Tracker:
+    """Holds the running residual statistics used for divergence detection."""
+
+    def __init__(self, cfg: TrackingConfig) -> None:
+        self.cfg = cfg
+        self.history: list[float] = []
+
+    def track(self, rgb: Tensor, depth: Tensor, weight: Tensor, render_rgb: Tensor,
+              render_depth: Tensor, render_alpha: Tensor, K: Tensor, pose_pred_c2w: Tensor
+              ) -> TrackResult:
+        """Track frame t against the render at the predicted pose. rgb (H,W,3), depth (H,W),
+        weight (H,W) = (1-p_t) w_t, render_* at ``pose_pred_c2w`` (4,4). Divergence (too few
+        valid pixels, residual far above the running median, pose jump) returns the prediction
+        with ``lost=True``."""
+        cfg = self.cfg
+        # un-premultiply: where alpha < 1 the render's colour is darkened by the missing mass
+        a = render_alpha.detach()
+        r_rgb = torch.where(a[..., None] > 1e-3, render_rgb.detach() / a.clamp_min(1e-3)[..., None],
+                            torch.zeros_like(render_rgb))
+        T, ab, info = align(to_gray(rgb), depth, weight, to_gray(r_rgb.clamp(0, 1)), render_depth,
+                            render_alpha, K, cfg)
+        pose = pose_pred_c2w.to(torch.float64) @ T
+        H, W = depth.shape
+        frac = info["valid"] / float(H * W)
+        jump_t = float(T[:3, 3].norm())
+        cos = float(((torch.trace(T[:3, :3]) - 1) / 2).clamp(-1, 1))
+        jump_r = math.degrees(math.acos(cos))
+        med = float(torch.tensor(self.history).median()) if len(self.history) >= 3 else None
+        reason = ""
+        if not math.isfinite(info["chi2"]) or not torch.isfinite(T).all():
+            reason = "non-finite solution"
+        elif frac < cfg.min_valid_fraction:
+            reason = f"too few valid pixels ({frac:.1%})"
+        elif jump_t > cfg.max_translation_jump or jump_r > cfg.max_rotation_jump_deg:
+            reason = f"pose jump {jump_t * 100:.1f} cm / {jump_r:.1f} deg vs prediction"
+        elif med is not None and info["chi2"] > cfg.max_residual_ratio * med:
+            reason = f"residual {info['chi2']:.3g} > {cfg.max_residual_ratio} x median {med:.3g}"
+        lost = bool(reason)
+        if not lost:
+            self.history.append(info["chi2"])
+            self.history = self.history[-cfg.residual_history:]
+        return TrackResult(pose_pred_c2w.to(torch.float64).clone() if lost else pose, lost, reason,
+                           info["chi2"], frac, (float(ab[0]), float(ab[1])), info["iterations"],
+                           {"jump_t": jump_t, "jump_r_deg": jump_r})

@@ -1,0 +1,239 @@
+"""Unit tests of the SLAM parts: tracker, config, Gaussian map PLY, insertion gating."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from mope.data import Intrinsics
+from mope.geometry import project, se3_exp, transform_points, invert_pose
+from mope.slam.config import (ABLATION_ROWS, SlamConfig, ablation_preset, apply_overrides,
+                              config_from_dict, config_to_dict, load_config, resolve)
+from mope.slam.gaussians import SH_C0, GaussianMap
+from mope.slam.tracker import Tracker
+from mope.slam.config import TrackingConfig
+
+from test_slam_scene import render_room
+
+INTR = Intrinsics(200.0, 200.0, 80.0, 60.0, 160, 120)
+K = torch.tensor(INTR.K, dtype=torch.float32)
+
+
+def _t(a):
+    return torch.from_numpy(np.ascontiguousarray(a))
+
+
+# ------------------------------------------------------------------ tracker
+
+
+def test_tracker_recovers_known_pose_offset():
+    """Frame rendered at P0 (analytic ray cast) is the 'map render'; frame at P1 = P0 exp(xi) is
+    the current frame: the tracker must return P1 from the prediction P0."""
+    P0 = np.eye(4)
+    P0[:3, 3] = [0.1, -0.05, 0.2]
+    xi = torch.tensor([0.015, -0.01, 0.02, 0.01, -0.012, 0.006], dtype=torch.float64)
+    P1 = (torch.from_numpy(P0) @ se3_exp(xi)).numpy()
+    rgb0, d0 = render_room(P0, INTR)
+    rgb1, d1 = render_room(P1, INTR)
+    res = Tracker(TrackingConfig()).track(_t(rgb1), _t(d1), torch.ones(120, 160), _t(rgb0), _t(d0),
+                                          torch.ones(120, 160), K, torch.from_numpy(P0))
+    assert not res.lost, res.reason
+    err_t = np.linalg.norm(res.pose_c2w.numpy()[:3, 3] - P1[:3, 3])
+    R_err = res.pose_c2w.numpy()[:3, :3].T @ P1[:3, :3]
+    err_r = math.degrees(math.acos(np.clip((np.trace(R_err) - 1) / 2, -1, 1)))
+    start_t = np.linalg.norm(P0[:3, 3] - P1[:3, 3])
+    assert err_t < 1e-3 < start_t  # < 1 mm from a 2.7 cm offset
+    assert err_r < 0.05
+
+
+def test_tracker_exposure_compensation():
+    """A global gain/offset on the current image is absorbed by (a, b)."""
+    P0 = np.eye(4)
+    xi = torch.tensor([0.01, 0.005, -0.01, 0.0, 0.01, 0.0], dtype=torch.float64)
+    P1 = se3_exp(xi).numpy()
+    rgb0, d0 = render_room(P0, INTR)
+    rgb1, d1 = render_room(P1, INTR)
+    dark = rgb1 * 0.8 + 0.05
+    res = Tracker(TrackingConfig(exposure_prior=1e-2)).track(
+        _t(dark), _t(d1), torch.ones(120, 160), _t(rgb0), _t(d0), torch.ones(120, 160), K,
+        torch.from_numpy(P0))
+    assert np.linalg.norm(res.pose_c2w.numpy()[:3, 3] - P1[:3, 3]) < 2e-3
+    a, b = res.exposure
+    # I_render = a I_t + b with I_t = 0.8 I + 0.05  =>  a = 1.25, b = -0.0625
+    assert a == pytest.approx(1.25, abs=0.03) and b == pytest.approx(-0.0625, abs=0.02)
+
+
+def test_tracker_ignores_high_posterior_region():
+    """A 'person' (a textured box near the camera that moved between the frames) covers a third
+    of the current frame. With weight 0 there ((1 - p) w, p = 1) the pose is recovered exactly;
+    counting it (p = 0) gives a clearly worse pose."""
+    P0 = np.eye(4)
+    xi = torch.tensor([0.02, 0.0, 0.01, 0.0, 0.01, 0.0], dtype=torch.float64)
+    P1 = se3_exp(xi).numpy()
+    rgb0, d0 = render_room(P0, INTR)
+    rgb1, d1 = render_room(P1, INTR)
+    # the blob: a fronto-parallel patch 1.2 m in front of the camera with its own texture
+    blob = np.zeros((120, 160), bool)
+    blob[20:100, 20:75] = True
+    yy, xx = np.mgrid[0:120, 0:160]
+    rgb1 = rgb1.copy()
+    d1 = d1.copy()
+    rgb1[blob] = np.stack([0.5 + 0.4 * np.sin(xx[blob] / 3.0), 0.3 + 0.2 * np.cos(yy[blob] / 4.0),
+                           0.5 + 0.3 * np.sin((xx[blob] + yy[blob]) / 5.0)], -1)
+    d1[blob] = 1.2
+    cfg = TrackingConfig()
+    errs = {}
+    for name, p in (("weighted", blob.astype(np.float32)), ("unweighted", np.zeros_like(d1))):
+        res = Tracker(cfg).track(_t(rgb1), _t(d1), _t(1 - p), _t(rgb0), _t(d0),
+                                 torch.ones(120, 160), K, torch.from_numpy(P0))
+        errs[name] = np.linalg.norm(res.pose_c2w.numpy()[:3, 3] - P1[:3, 3])
+    assert errs["weighted"] < 1.5e-3
+    assert errs["unweighted"] > 2 * errs["weighted"]
+
+
+def test_tracker_flags_divergence_when_nothing_overlaps():
+    rgb0, d0 = render_room(np.eye(4), INTR)
+    res = Tracker(TrackingConfig()).track(_t(rgb0), _t(d0), torch.ones(120, 160), _t(rgb0),
+                                          _t(d0), torch.zeros(120, 160), K,
+                                          torch.eye(4, dtype=torch.float64))
+    assert res.lost and "valid pixels" in res.reason
+    assert torch.equal(res.pose_c2w, torch.eye(4, dtype=torch.float64))
+
+
+# ------------------------------------------------------------------ config
+
+
+def test_config_overrides_and_unknown_key():
+    cfg = apply_overrides(SlamConfig(), {"permanence.tau_ins": 0.5, "mapping.iterations": 7,
+                                         "method": "memoryless", "tracking.iterations": [3, 2]})
+    assert cfg.permanence.tau_ins == 0.5 and cfg.mapping.iterations == 7
+    assert cfg.tracking.iterations == (3, 2) and cfg.method == "memoryless"
+    with pytest.raises(ValueError) as e:
+        apply_overrides(SlamConfig(), {"permanence.tau_inss": 0.5})
+    msg = str(e.value)
+    assert "permanence.tau_inss" in msg and "tau_ins" in msg and "rho" in msg
+    with pytest.raises(ValueError, match="mapping.iterations"):
+        apply_overrides(SlamConfig(), {"mapping.iterations": "many"})
+    with pytest.raises(ValueError, match="method"):
+        apply_overrides(SlamConfig(), {"method": "magic"})
+
+
+def test_config_roundtrip_file_and_presets(tmp_path):
+    cfg = apply_overrides(SlamConfig(), {"keyframes.window": 3, "ablation.opacity_decay": False})
+    d = config_to_dict(cfg)
+    assert config_from_dict(d) == cfg
+    f = tmp_path / "c.json"
+    f.write_text(json.dumps({"permanence": {"rho": 0.3}}))
+    loaded = load_config(f)
+    assert loaded.permanence.rho == 0.3 and loaded.keyframes.window == SlamConfig().keyframes.window
+    f.write_text(json.dumps({"bogus": 1}))
+    with pytest.raises(ValueError, match="c.json.*bogus"):
+        load_config(f)
+    assert [ablation_preset(r).temporal_fusion for r in ABLATION_ROWS] == [True] * 5
+    full = ablation_preset("full")
+    assert full.semantic_prior and full.insertion_gating and full.opacity_decay
+    assert not any([ablation_preset("temporal_fusion").semantic_prior,
+                    ablation_preset("tf_semantic").insertion_gating,
+                    ablation_preset("tf_gating").opacity_decay,
+                    ablation_preset("tf_decay").insertion_gating])
+    # memoryless = the same system with p_t = m_t
+    r = resolve(SlamConfig(method="memoryless"))
+    assert r.permanence.memoryless and not r.ablation.temporal_fusion
+    assert r.ablation.insertion_gating and r.ablation.opacity_decay
+    assert not resolve(SlamConfig()).permanence.memoryless
+
+
+# ------------------------------------------------------------------ Gaussian map
+
+
+def test_gaussian_map_ply_roundtrip(tmp_path):
+    from plyfile import PlyData
+
+    g = GaussianMap()
+    gen = torch.Generator().manual_seed(0)
+    n = 50
+    q = torch.randn(n, 4, generator=gen)
+    g.add(torch.randn(n, 3, generator=gen), torch.rand(n, 3, generator=gen),
+          torch.rand(n, 3, generator=gen) * 0.1 + 0.01, torch.rand(n, generator=gen) * 0.8 + 0.1,
+          q / q.norm(dim=1, keepdim=True))
+    path = tmp_path / "map.ply"
+    g.to_ply(path)
+    v = PlyData.read(str(path))["vertex"]
+    names = v.data.dtype.names
+    assert names[:9] == ("x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2")
+    assert "f_rest_44" in names and names[-8:] == ("opacity", "scale_0", "scale_1", "scale_2",
+                                                   "rot_0", "rot_1", "rot_2", "rot_3")
+    # the 3DGS convention, checked on the raw file values
+    np.testing.assert_allclose(v["f_dc_1"], (g.colors[:, 1].detach().numpy() - 0.5) / SH_C0,
+                               rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(1 / (1 + np.exp(-v["opacity"])), g.opacity.numpy(), atol=1e-5)
+    h = GaussianMap.from_ply(path)
+    for name in ("means", "colors", "log_scales", "opacity_logits"):
+        torch.testing.assert_close(getattr(h, name).detach(), getattr(g, name).detach(),
+                                   atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(h.quats.detach().abs(), g.quats.detach().abs(), atol=1e-5,
+                               rtol=1e-5)
+    bad = tmp_path / "bad.ply"
+    bad.write_text("not a ply")
+    with pytest.raises(ValueError, match="bad.ply"):
+        GaussianMap.from_ply(bad)
+
+
+def test_gaussian_map_prune_and_densify():
+    g = GaussianMap()
+    g.add(torch.zeros(4, 3), torch.full((4, 3), 0.5), torch.tensor([0.01, 0.01, 0.2, 1.0]),
+          torch.tensor([0.9, 0.001, 0.9, 0.9]))
+    assert g.prune(min_opacity=0.01, max_scale=0.5) == 2  # the faint one and the huge one
+    assert len(g) == 2
+    # clone the small hot one, split the large hot one into two children
+    big = g.log_scales.detach().exp().max(1).values > 0.05
+    added = g.densify(torch.tensor([1.0, 1.0]), 0.5, 0.05, 100)
+    assert added == 2 and len(g) == 4
+    scales = sorted(g.log_scales.detach().exp()[:, 0].tolist())
+    assert scales[0] == pytest.approx(0.01) and scales[1] == pytest.approx(0.01)
+    assert scales[2] == pytest.approx(0.2 / 1.6) and scales[3] == pytest.approx(0.2 / 1.6)
+    assert big.sum() == 1
+
+
+# ------------------------------------------------------------------ insertion gate
+
+
+def test_insertion_respects_keep_mask():
+    """No Gaussian is created from pixels the gate rejects (high posterior, dilated)."""
+    from mope.permanence import PermanenceConfig
+    from mope.slam.config import AblationConfig, MappingConfig
+    from mope.slam.keyframes import Keyframe
+    from mope.slam.mapper import Mapper
+
+    intr = Intrinsics(40.0, 40.0, 16.0, 12.0, 32, 24)
+    Km = torch.tensor(intr.K, dtype=torch.float32)
+    rgb, depth = render_room(np.eye(4), intr)
+    g = GaussianMap()
+    g.add(torch.tensor([[0.0, 0.0, -5.0]]), torch.ones(1, 3), torch.tensor([0.01]), 0.9)  # behind
+    perm = PermanenceConfig(skip_keep_fraction=0.0, skip_dynamic_fraction=1.0)
+    mapper = Mapper(g, None, Km, 32, 24, MappingConfig(), perm, AblationConfig(),
+                    backend="reference")
+    p = torch.zeros(24, 32)
+    p[:, :12] = 1.0  # the left part is dynamic
+    kf = Keyframe(index=3, pose_c2w=torch.eye(4, dtype=torch.float64), rgb=_t(rgb),
+                  depth=_t(depth), p=p, beta=torch.full((24, 32), 0.3), feats=None, m_sem=None)
+    info = mapper.insert(kf)
+    assert not info["skipped"] and info["inserted"] > 0
+    new = g.means.detach()[1:]
+    uv, z = project(new, Km)
+    assert (z > 0).all()
+    # gate dilation 2 px: nothing from columns < 12 + 2
+    assert float(uv[:, 0].min()) >= 14.0
+    assert info["inserted"] == len(g) - 1
+    # gating off: the left part is inserted too (the map is now non-empty everywhere right)
+    g2 = GaussianMap()
+    g2.add(torch.tensor([[0.0, 0.0, -5.0]]), torch.ones(1, 3), torch.tensor([0.01]), 0.9)
+    m2 = Mapper(g2, None, Km, 32, 24, MappingConfig(), perm,
+                AblationConfig(insertion_gating=False), backend="reference")
+    m2.insert(kf)
+    uv2, _ = project(g2.means.detach()[1:], Km)
+    assert float(uv2[:, 0].min()) < 2.0

@@ -1,0 +1,127 @@
+"""End-to-end: run_slam / mope run on tiny synthetic sequences (mope.synth), outputs and errors."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mope.slam.api import run_slam
+from mope.slam.config import SlamConfig, apply_overrides
+
+# small and fast: a few mapping iterations, no person segmenter (tested with it in one run)
+FAST = {"semantic.kind": "none", "mapping.first_iterations": 30, "mapping.iterations": 8,
+        "mapping.final_max_iterations": 20, "eval_every": 3}
+
+
+def _synth(folder: Path, scenario: str, frames: int, w: int = 160, h: int = 120) -> Path:
+    from mope.synth import SynthConfig, generate
+
+    generate(SynthConfig(out=folder, scenario=scenario, frames=frames, width=w, height=h, seed=1,
+                         progress=False))
+    return folder
+
+
+@pytest.fixture(scope="module")
+def static_seq(tmp_path_factory):
+    return _synth(tmp_path_factory.mktemp("static"), "static", 8)
+
+
+@pytest.fixture(scope="module")
+def dynamic_seq(tmp_path_factory):
+    return _synth(tmp_path_factory.mktemp("sg"), "stop_and_go", 8)
+
+
+def test_run_static_writes_everything(static_seq, tmp_path):
+    from mope.data.io import read_tum_trajectory
+    from mope.slam.gaussians import GaussianMap
+
+    out = tmp_path / "run"
+    res = run_slam(static_seq, out, apply_overrides(SlamConfig(), FAST), progress=False)
+    for name in ("config.json", "traj_est.txt", "map.ply", "metrics.json", "timing.json"):
+        assert (out / name).is_file(), name
+    m = json.loads((out / "metrics.json").read_text())
+    t = json.loads((out / "timing.json").read_text())
+    for key in ("ate_rmse_m", "ghost_psnr_db", "bg_psnr_db", "num_gaussians", "psnr_db", "ssim",
+                "lpips", "bg_mae", "tail_bg_psnr_db", "tail_bg_mae"):
+        assert key in m, key
+    assert set(t["ms_per_frame"]) >= {"uncertainty", "filter", "tracking", "mapping", "total"}
+    assert t["peak_rss_mb"] > 0 and t["frames"] == 8 and t["num_gaussians"] == m["num_gaussians"]
+    assert m["completed"] and m["ate_align"] == "se3"
+    # sane tracking: a few cm at most on 8 static frames at 160x120 (the camera moves ~7 cm)
+    assert m["ate_rmse_m"] is not None and m["ate_rmse_m"] < 0.05
+    assert m["psnr_db"] > 12
+    if m["lpips"] is None:
+        assert m["lpips_unavailable"]
+    ts, poses = read_tum_trajectory(out / "traj_est.txt")
+    assert len(ts) == 8 and np.allclose(poses[0], np.eye(4), atol=1e-6)
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["method"] == "mope" and cfg["permanence"]["memoryless"] is False
+    assert len(GaussianMap.from_ply(out / "map.ply")) == m["num_gaussians"]
+    imgs = {p.name.split("_")[0] for p in (out / "images").iterdir()}
+    assert {"posterior", "uncertainty", "render", "trajectory.png"} <= imgs
+    assert res["metrics"]["ate_rmse_m"] == m["ate_rmse_m"]
+
+
+def test_run_dynamic_both_methods_ghost_metrics(dynamic_seq, tmp_path):
+    """stop_and_go has masks and clean backgrounds: ghost and background metrics are computed;
+    the memoryless run is the same system with p_t = m_t (its posterior is its measurement)."""
+    out = {}
+    for method in ("mope", "memoryless"):
+        cfg = apply_overrides(SlamConfig(method=method),
+                              {**FAST, "semantic.kind": "mediapipe" if method == "mope" else "none"})
+        out[method] = run_slam(dynamic_seq, tmp_path / method, cfg, progress=False)["metrics"]
+        m = out[method]
+        assert m["bg_psnr_db"] is not None and m["ghost_psnr_db"] is not None, m
+        assert m["ghost_pixels"] > 0
+    c = json.loads((tmp_path / "memoryless" / "config.json").read_text())
+    assert c["permanence"]["memoryless"] is True and c["ablation"]["insertion_gating"] is True
+
+
+def test_monocular_is_refused(tmp_path):
+    import imageio.v3 as iio
+
+    folder = tmp_path / "mono"
+    folder.mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(3):
+        iio.imwrite(folder / f"{i:04d}.png", rng.integers(0, 255, (48, 64, 3), dtype=np.uint8))
+    (folder / "intrinsics.txt").write_text("50 50 32 24 64 48\n")
+    with pytest.raises(ValueError, match="needs a depth prior"):
+        run_slam(folder, tmp_path / "out", SlamConfig(), progress=False)
+    from mope.slam.cli import run_main
+
+    assert run_main(["--data", str(folder), "--out", str(tmp_path / "o2")]) == 2
+
+
+def test_interrupted_run_keeps_trajectory(static_seq, tmp_path):
+    out = tmp_path / "int"
+
+    def stop(i, res):
+        if i == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_slam(static_seq, out, apply_overrides(SlamConfig(), FAST), progress=False,
+                 on_frame=stop)
+    lines = [ln for ln in (out / "traj_est.txt").read_text().splitlines()
+             if not ln.startswith("#")]
+    assert len(lines) == 3
+    t = json.loads((out / "timing.json").read_text())
+    assert t["completed"] is False and t["frames"] == 3
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["completed"] is False
+
+
+def test_cli_run_and_bad_key(static_seq, tmp_path, capsys):
+    from mope.slam.cli import run_main
+
+    cfg = tmp_path / "c.json"
+    cfg.write_text(json.dumps({"mapping": {"bogus": 1}}))
+    assert run_main(["--data", str(static_seq), "--out", str(tmp_path / "x"),
+                     "--config", str(cfg)]) == 2
+    err = capsys.readouterr().err
+    assert "mapping.bogus" in err and "iterations" in err
+    assert run_main(["--data", str(tmp_path / "missing"), "--out", str(tmp_path / "y")]) == 2
