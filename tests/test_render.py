@@ -310,3 +310,24 @@ def test_cpu_backend_is_deterministic_across_thread_counts():
     for a, b in zip((o1.color, o1.depth, o1.alpha, o1.pixel_count, *g1),
                     (o2.color, o2.depth, o2.alpha, o2.pixel_count, *g2)):
         assert torch.equal(a, b)
+
+
+def test_equal_depths_composite_in_id_order():
+    """Gaussians at exactly the same depth composite in index order (gsplat's stable sort): the
+    cpu backend's global depth sort must be stable, across tile boundaries too."""
+    g = torch.Generator().manual_seed(3)
+    n, w, h = 40, W, H
+    f = 50.0
+    K = torch.tensor([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1]])
+    z = torch.full((n,), 2.0)  # exactly representable; the identity pose keeps it exact
+    u, v = torch.rand(n, generator=g) * w, torch.rand(n, generator=g) * h
+    means = torch.stack([(u - w / 2) / f * z, (v - h / 2) / f * z, z], -1)
+    params = [means, torch.randn(n, 4, generator=g), torch.log(0.05 + 0.1 * torch.rand(n, 3, generator=g)),
+              torch.full((n,), 3.0), torch.rand(n, 3, generator=g), torch.eye(4)]
+    cpu, _ = _render("cpu", params, K)
+    ref, _ = _render("reference", [p.double() for p in params], K.double())
+    torch.testing.assert_close(cpu.color.double(), ref.color, atol=1e-4, rtol=0)
+    # non-vacuous: the reverse order renders a clearly different image
+    rev = [p.flip(0) if p.dim() and p.shape[0] == n else p for p in params[:5]] + [params[5]]
+    flipped, _ = _render("reference", [p.double() for p in rev], K.double())
+    assert float((flipped.color - ref.color).detach().abs().max()) > 0.05

@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -65,7 +66,11 @@ def _check_tensor(name: str, t, shape: tuple, dtype, device) -> None:
                          "inputs must share one dtype")
     if t.device != device:
         raise ValueError(f"rasterize: {name} is on {t.device} but means is on {device}")
-    if not bool(torch.isfinite(t).all()):
+    # CPU: numpy's single-threaded check; torch's would fork/join its OpenMP pool per call,
+    # which costs a scheduler time slice per call on shared cores
+    finite = (bool(np.isfinite(t.detach().numpy()).all()) if t.device.type == "cpu"
+              else bool(torch.isfinite(t).all()))
+    if not finite:
         raise ValueError(f"rasterize: {name} contains NaN or inf")
 
 
@@ -85,7 +90,8 @@ def _validate(means, quats, log_scales, opacity_logits, colors, viewmat, K, widt
         _check_tensor(name, t, shape, dt, dev)
     if background is not None:
         _check_tensor("background", background, (3,), dt, dev)
-    if N and bool((quats.norm(dim=-1) == 0).any()):
+    if N and bool(((quats.detach().numpy() == 0).all(-1) if quats.device.type == "cpu"
+                   else (quats == 0).all(-1)).any()):
         raise ValueError("rasterize: quats has a zero-norm row (no rotation defined)")
     for name, v in (("width", width), ("height", height)):
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:

@@ -1,4 +1,4 @@
-// mope CPU Gaussian rasteriser: EWA projection, tile binning, per-tile depth sort, front-to-back
+// mope CPU Gaussian rasteriser: EWA projection, depth sort, tile binning, front-to-back
 // compositing and the analytic backward pass, with gsplat 1.5.3's constants so that the cpu and
 // cuda backends produce the same images.
 //
@@ -10,9 +10,10 @@
 //     loop covers only the Gaussian's extent box (where alpha >= 1/255 can hold; pixels outside
 //     are skipped by the 1/255 rule anyway), 8 pixels of a row at a time in SIMD lanes (GCC
 //     vector extensions), branch-free except for cheap whole-chunk skips;
-//   * tiles are handed to threads dynamically (an atomic counter); the backward pass writes each
-//     (tile, Gaussian) pair's gradient into that pair's own slot and reduces the slots per
-//     Gaussian afterwards, so there are no data races and results are deterministic.
+//   * tiles are handed to threads dynamically (an atomic counter; plain std::threads, see
+//     LoopPool); the backward pass writes each (tile, Gaussian) pair's gradient into that
+//     pair's own slot and reduces the slots per Gaussian afterwards, so there are no data races
+//     and results are deterministic.
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
 
@@ -28,6 +29,13 @@
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <condition_variable>
+#include <functional>
+#include <memory>
+#include <mutex>
+#include <system_error>
+#include <thread>
+#include <unistd.h>
 #include <vector>
 #include <chrono>
 #include <cstdio>
@@ -85,6 +93,18 @@ inline int movemask(v8i m) {
   return r;
 #endif
 }
+// a * b + c, fused where the CPU has FMA. Used explicitly, never by contraction
+// (-ffp-contract=off): in accumulations that feed no skip/stop decision (colour, depth,
+// gradients) and in vexp, which both passes share; every expression that decides a skip or stop
+// is spelled the same, unfused, in the forward and the backward pass.
+inline v8f fmadd(v8f a, v8f b, v8f c) {
+#if defined(__FMA__)
+  return reinterpret_cast<v8f>(_mm256_fmadd_ps(reinterpret_cast<__m256>(a), reinterpret_cast<__m256>(b),
+                                                reinterpret_cast<__m256>(c)));
+#else
+  return a * b + c;
+#endif
+}
 inline float hsum(v8f v) { return ((v[0] + v[1]) + (v[2] + v[3])) + ((v[4] + v[5]) + (v[6] + v[7])); }
 inline int32_t hsumi(v8i v) { return ((v[0] + v[1]) + (v[2] + v[3])) + ((v[4] + v[5]) + (v[6] + v[7])); }
 
@@ -96,14 +116,16 @@ inline v8f vexp(v8f x) {
   x = x > hi ? hi : x;
   const v8f fx = x * 1.44269504088896341f;
   const v8f n = (fx + 12582912.f) - 12582912.f;  // round to nearest
-  const v8f r = (x - n * 0.693359375f) + n * 2.12194440e-4f;
+  // fused (FMA) Horner steps halve the latency of this dependency chain, which bounds the
+  // tile loops; forward and backward call this same function, so they still agree exactly
+  const v8f r = fmadd(n, vsplat(2.12194440e-4f), x - n * 0.693359375f);
   v8f p = vsplat(1.9875691500e-4f);
-  p = p * r + 1.3981999507e-3f;
-  p = p * r + 8.3334519073e-3f;
-  p = p * r + 4.1665795894e-2f;
-  p = p * r + 1.6666665459e-1f;
-  p = p * r + 5.0000001201e-1f;
-  const v8f y = p * r * r + r + 1.f;
+  p = fmadd(p, r, vsplat(1.3981999507e-3f));
+  p = fmadd(p, r, vsplat(8.3334519073e-3f));
+  p = fmadd(p, r, vsplat(4.1665795894e-2f));
+  p = fmadd(p, r, vsplat(1.6666665459e-1f));
+  p = fmadd(p, r, vsplat(5.0000001201e-1f));
+  const v8f y = fmadd(p, r * r, r + 1.f);
   const v8i e = (__builtin_convertvector(n, v8i) + 127) << 23;
   return y * reinterpret_cast<const v8f&>(e);
 }
@@ -161,32 +183,116 @@ struct DenormalGuard {
 #endif
 };
 
-template <typename F>
-void parallel_ftz(int64_t n, int64_t grain, const F& fn) {
-  at::parallel_for(0, n, grain, [&](int64_t b, int64_t e) {
+// Parallel loops on a small pool of our own threads instead of at::parallel_for. Torch's
+// OpenMP workers busy-wait after every parallel region (libgomp's default spin policy): on
+// shared cores (another job keeping both busy) a spinning worker steals the time slices of the
+// thread doing real work, and the region's end waits for a descheduled thread; measured 2-10x
+// slower with 2 threads than with 1. Here idle workers sleep on a condition variable, all work
+// is handed out dynamically, and the caller waits only for blocks that a worker has actually
+// claimed, never for a worker to wake up (if none does, the caller does every block itself).
+// Results do not depend on which thread ran what.
+struct LoopJob {
+  std::function<void(int64_t, int64_t, int)> fn;  // called only for claimed blocks < n
+  int64_t n = 0, grain = 1;
+  std::atomic<int64_t> next{0}, remaining{0};      // items not claimed yet / not finished yet
+  std::mutex m;
+  std::condition_variable cv;
+  bool finished = false;
+  void work(int worker) {
     DenormalGuard guard;
-    fn(b, e);
-  });
+    for (int64_t b = next.fetch_add(grain); b < n; b = next.fetch_add(grain)) {
+      const int64_t e = std::min(n, b + grain);
+      fn(b, e, worker);
+      if (remaining.fetch_sub(e - b) == e - b) {
+        std::lock_guard<std::mutex> lk(m);
+        finished = true;
+        cv.notify_all();
+      }
+    }
+  }
+};
+
+class LoopPool {
+ public:
+  // the process's pool (a fresh one after fork(): the parent's threads do not exist there)
+  static LoopPool& get() {
+    static std::mutex mu;
+    static LoopPool* pool = nullptr;
+    std::lock_guard<std::mutex> lk(mu);
+    if (pool == nullptr || pool->pid_ != getpid()) pool = new LoopPool();  // never freed: workers outlive callers
+    return *pool;
+  }
+  // offer job to up to `helpers` pool threads (started on demand)
+  void offer(const std::shared_ptr<LoopJob>& job, int helpers) {
+    std::lock_guard<std::mutex> lk(m_);
+    while (static_cast<int>(nthreads_) < helpers) {
+      const int id = static_cast<int>(nthreads_) + 1;
+      try {
+        std::thread([this, id] { loop(id); }).detach();
+      } catch (const std::system_error&) {  // no more threads: the caller does the work
+        break;
+      }
+      ++nthreads_;
+    }
+    job_ = job;
+    ++gen_;
+    cv_.notify_all();
+  }
+
+ private:
+  LoopPool() : pid_(getpid()) {}
+  void loop(int id) {
+    uint64_t seen = 0;
+    for (;;) {
+      std::shared_ptr<LoopJob> job;
+      {
+        std::unique_lock<std::mutex> lk(m_);
+        cv_.wait(lk, [&] { return gen_ != seen; });
+        seen = gen_;
+        job = job_;
+      }
+      if (job) job->work(id);
+    }
+  }
+  pid_t pid_;
+  std::mutex m_;
+  std::condition_variable cv_;
+  std::shared_ptr<LoopJob> job_;
+  uint64_t gen_ = 0;
+  size_t nthreads_ = 0;
+};
+
+// Worker threads for a job: torch's intra-op thread count (torch.set_num_threads), but one
+// thread for small jobs, where waking threads costs more than it saves.
+inline int work_threads(int64_t work, int64_t min_work) {
+  return work < min_work ? 1 : std::max(1, at::get_num_threads());
 }
 
-// Small jobs run on one thread: a fork/join costs more than it saves.
-inline int work_threads(int64_t n_isect, int nworkers) { return n_isect < 4096 ? 1 : nworkers; }
-
-// Run fn(item) for item in [0, n) on torch's threads, items handed out dynamically (tiles have
-// very uneven work). fn gets (item, worker) so it can use per-worker scratch.
+// fn(b, e, worker) over [0, n) in blocks of `grain` items, handed out dynamically (tiles have
+// very uneven work; a preempted thread must not hold a fixed share).
 template <typename F>
-void dynamic_for(int64_t n, int nworkers, const F& fn) {
-  if (nworkers <= 1) {
+void dynamic_for(int64_t n, int64_t grain, int nworkers, const F& fn) {
+  if (nworkers <= 1 || n <= grain) {
     DenormalGuard guard;
-    for (int64_t i = 0; i < n; ++i) fn(i, 0);
+    if (n > 0) fn(int64_t(0), n, 0);
     return;
   }
-  std::atomic<int64_t> next{0};
-  at::parallel_for(0, nworkers, 1, [&](int64_t b, int64_t e) {
-    DenormalGuard guard;
-    for (int64_t w = b; w < e; ++w) {
-      for (int64_t i = next.fetch_add(1); i < n; i = next.fetch_add(1)) fn(i, static_cast<int>(w));
-    }
+  auto job = std::make_shared<LoopJob>();
+  job->fn = [&fn](int64_t b, int64_t e, int w) { fn(b, e, w); };
+  job->n = n;
+  job->grain = grain;
+  job->remaining = n;
+  LoopPool::get().offer(job, nworkers - 1);
+  job->work(0);
+  std::unique_lock<std::mutex> lk(job->m);
+  job->cv.wait(lk, [&] { return job->finished; });
+}
+
+// fn(item) for each item in [0, n), one item at a time (dynamic_for with grain 1)
+template <typename F>
+void each_dynamic(int64_t n, int nworkers, const F& fn) {
+  dynamic_for(n, 1, nworkers, [&](int64_t b, int64_t e, int) {
+    for (int64_t i = b; i < e; ++i) fn(i);
   });
 }
 
@@ -206,7 +312,9 @@ struct Proj {
 // gsplat 1.5.3 (ProjectionEWA3DGSFused.cu): cull outside [near, far], det <= 0, opacity < 1/255;
 // opacity-aware per-axis extents r = ceil(sqrt(2 ln(255 op)) * sqrt(cov2d_xx)) (at most 3.33
 // sigma; exactly the box where alpha >= 1/255 can hold); cull if off-screen.
-template <typename T>
+// kGeometryOnly (the backward pass, for Gaussians the forward kept): fill P up to cov2d, no
+// culling tests (a borderline one could flip in double) and no extents.
+template <typename T, bool kGeometryOnly = false>
 inline bool project_one(const Camera& c, const float* mean, const float* quat, const float* ls,
                         float op, float eps2d, Proj<T>& P, float* gd, int& rx, int& ry) {
   T R[9];
@@ -215,7 +323,7 @@ inline bool project_one(const Camera& c, const float* mean, const float* quat, c
     P.pc[i] = R[i * 3] * mean[0] + R[i * 3 + 1] * mean[1] + R[i * 3 + 2] * mean[2] + c.t[i];
   const T x = P.pc[0], y = P.pc[1], z = P.pc[2];
   rx = ry = 0;
-  if (!(z >= c.near_plane && z <= c.far_plane)) return false;
+  if (!kGeometryOnly && !(z >= c.near_plane && z <= c.far_plane)) return false;
   quat_to_rotmat(quat, P.Rq, P.qn);
   for (int j = 0; j < 3; ++j) P.s[j] = std::exp(ls[j]);
   for (int i = 0; i < 3; ++i)
@@ -260,6 +368,7 @@ inline bool project_one(const Camera& c, const float* mean, const float* quat, c
   }
   a += eps2d; cc += eps2d;
   P.cov2d[0] = a; P.cov2d[1] = b; P.cov2d[2] = cc;
+  if (kGeometryOnly) return true;
   const T det = a * cc - b * b;
   if (!(det > 0.f)) return false;
   if (!(op >= ALPHA_MIN)) return false;
@@ -294,9 +403,12 @@ std::vector<at::Tensor> forward(const at::Tensor& means, const at::Tensor& quats
   auto fopt = means.options();
   auto iopt = fopt.dtype(at::kInt);
 
-  at::Tensor gdata = at::zeros({N, GD}, fopt);
-  at::Tensor radii = at::zeros({N}, iopt);
-  at::Tensor rects = at::zeros({N, 4}, iopt);  // tile rect tx0 ty0 tx1 ty1 (exclusive ends)
+  // at::empty, never at::zeros/fill here: torch fills large tensors with an OpenMP region, and
+  // each such fork/join can cost a scheduler time slice on shared cores. Every entry that is
+  // read later is written by the loops below.
+  at::Tensor gdata = at::empty({N, GD}, fopt);
+  at::Tensor radii = at::empty({N}, iopt);
+  at::Tensor rects = at::empty({N, 4}, iopt);  // tile rect tx0 ty0 tx1 ty1 (exclusive ends); visible only
   const float* pm = means.data_ptr<float>();
   const float* pq = quats.data_ptr<float>();
   const float* ps = log_scales.data_ptr<float>();
@@ -309,10 +421,11 @@ std::vector<at::Tensor> forward(const at::Tensor& means, const at::Tensor& quats
   PhaseTimer timer;
   std::atomic<int64_t> g_evals{0};
   // 1. projection + culling + tile rectangles (parallel over Gaussians)
-  parallel_ftz(N, 1024, [&](int64_t b, int64_t e) {
+  dynamic_for(N, 2048, work_threads(N, 8192), [&](int64_t b, int64_t e, int) {
     Proj<float> P;
     for (int64_t g = b; g < e; ++g) {
       float* gd = pg + g * GD;
+      std::memset(gd, 0, GD * sizeof(float));  // culled rows stay defined (never read)
       const float op = 1.f / (1.f + std::exp(-po[g]));
       int rx, ry;
       if (!project_one(cam, pm + g * 3, pq + g * 4, ps + g * 3, op, static_cast<float>(eps2d), P, gd,
@@ -351,21 +464,51 @@ std::vector<at::Tensor> forward(const at::Tensor& means, const at::Tensor& quats
   int64_t* poff = offsets.data_ptr<int64_t>();
   for (int t = 0; t < ntiles; ++t) poff[t + 1] = poff[t] + tile_count[t];
   const int64_t n_isect = poff[ntiles];
-  std::vector<uint64_t> keys(n_isect);
-  {
-    std::vector<int64_t> cursor(poff, poff + ntiles);
-    for (int64_t g = 0; g < N; ++g) {
-      if (pr[g] == 0) continue;
-      const int* rc = prect + g * 4;
-      uint32_t zb;
-      std::memcpy(&zb, pg + g * GD + 9, 4);  // z > 0: float bits order like the floats
-      const uint64_t key = (static_cast<uint64_t>(zb) << 32) | static_cast<uint64_t>(g);
-      for (int ty = rc[1]; ty < rc[3]; ++ty)
-        for (int tx = rc[0]; tx < rc[2]; ++tx) keys[cursor[ty * cam.tiles_x + tx]++] = key;
-    }
-  }
+  // Depth order: one stable radix sort of the visible Gaussians by depth (ties keep id order),
+  // then the tile lists are filled in that order, so every tile's list comes out sorted (as
+  // gsplat's global sort by tile | depth) without a comparison sort per tile.
   at::Tensor ids = at::empty({n_isect}, iopt);
   int* pids = ids.data_ptr<int>();
+  {
+    std::vector<uint32_t> key, key2;
+    std::vector<int32_t> order, order2;
+    for (int64_t g = 0; g < N; ++g) {
+      if (pr[g] == 0) continue;
+      uint32_t zb;
+      std::memcpy(&zb, pg + g * GD + 9, 4);  // z > 0: float bits order like the floats
+      key.push_back(zb);
+      order.push_back(static_cast<int32_t>(g));
+    }
+    const size_t nv = key.size();
+    key2.resize(nv);
+    order2.resize(nv);
+    constexpr int RBITS = 11, RBUCKETS = 1 << RBITS;  // 3 passes cover the 32 key bits
+    std::vector<uint32_t> hist(RBUCKETS);
+    for (int shift = 0; shift < 32; shift += RBITS) {
+      std::fill(hist.begin(), hist.end(), 0u);
+      for (size_t i = 0; i < nv; ++i) hist[(key[i] >> shift) & (RBUCKETS - 1)]++;
+      uint32_t sum = 0;
+      for (int b = 0; b < RBUCKETS; ++b) {
+        const uint32_t c = hist[b];
+        hist[b] = sum;
+        sum += c;
+      }
+      for (size_t i = 0; i < nv; ++i) {  // stable scatter
+        const uint32_t d = hist[(key[i] >> shift) & (RBUCKETS - 1)]++;
+        key2[d] = key[i];
+        order2[d] = order[i];
+      }
+      key.swap(key2);
+      order.swap(order2);
+    }
+    std::vector<int64_t> cursor(poff, poff + ntiles);
+    for (size_t i = 0; i < nv; ++i) {
+      const int32_t g = order[i];
+      const int* rc = prect + static_cast<int64_t>(g) * 4;
+      for (int ty = rc[1]; ty < rc[3]; ++ty)
+        for (int tx = rc[0]; tx < rc[2]; ++tx) pids[cursor[ty * cam.tiles_x + tx]++] = g;
+    }
+  }
 
   timer.lap("fwd binning");
   // 3. outputs
@@ -374,7 +517,7 @@ std::vector<at::Tensor> forward(const at::Tensor& means, const at::Tensor& quats
   at::Tensor alpha = at::empty({H, W}, fopt);
   at::Tensor T_final = at::empty({H, W}, fopt);
   at::Tensor last = at::empty({H, W}, iopt);
-  at::Tensor isect_count = at::zeros({n_isect}, iopt);
+  at::Tensor isect_count = at::empty({n_isect}, iopt);
   float* pcolor = color.data_ptr<float>();
   float* pD = depth_num.data_ptr<float>();
   float* pA = alpha.data_ptr<float>();
@@ -384,14 +527,10 @@ std::vector<at::Tensor> forward(const at::Tensor& means, const at::Tensor& quats
   const float* pbg = background.data_ptr<float>();
   const float bg0 = pbg[0], bg1 = pbg[1], bg2 = pbg[2];
 
-  const int nworkers = std::max(1, at::get_num_threads());
-  // 4. per tile: depth sort (key = depth bits << 32 | Gaussian id: ties keep id order), then
-  // front-to-back compositing. One parallel region: on shared cores every fork/join can cost a
-  // scheduler time slice.
-  dynamic_for(ntiles, work_threads(n_isect, nworkers), [&](int64_t tile, int) {
+  // 4. per tile: front-to-back compositing.
+  each_dynamic(ntiles, work_threads(n_isect, 4096), [&](int64_t tile) {
     const int64_t off = poff[tile], cnt = poff[tile + 1] - poff[tile];
-    std::sort(keys.begin() + off, keys.begin() + off + cnt);
-    for (int64_t k = 0; k < cnt; ++k) pids[off + k] = static_cast<int>(keys[off + k] & 0xffffffffu);
+    std::memset(pic + off, 0, static_cast<size_t>(cnt) * sizeof(int));
     const int tx = static_cast<int>(tile % cam.tiles_x), ty = static_cast<int>(tile / cam.tiles_x);
     const int X0 = tx * TILE, Y0 = ty * TILE;
     const int X1 = std::min(X0 + TILE, W) - 1, Y1 = std::min(Y0 + TILE, H) - 1;  // inclusive
@@ -456,10 +595,10 @@ std::vector<at::Tensor> forward(const at::Tensor& means, const at::Tensor& quats
             n_active -= nstop;
           }
           const v8f w = ok ? a * Tp : vsplat(0.f);
-          vstore(C0 + p, vload(C0 + p) + w * cr);
-          vstore(C1 + p, vload(C1 + p) + w * cg);
-          vstore(C2 + p, vload(C2 + p) + w * cbl);
-          vstore(D + p, vload(D + p) + w * z);
+          vstore(C0 + p, fmadd(w, vsplat(cr), vload(C0 + p)));
+          vstore(C1 + p, fmadd(w, vsplat(cg), vload(C1 + p)));
+          vstore(C2 + p, fmadd(w, vsplat(cbl), vload(C2 + p)));
+          vstore(D + p, fmadd(w, vsplat(z), vload(D + p)));
           vstore(T + p, ok ? nT : Tp);
           vstorei(lst + p, ok ? kk : vloadi(lst + p));
           npix -= ok;
@@ -485,8 +624,9 @@ std::vector<at::Tensor> forward(const at::Tensor& means, const at::Tensor& quats
   timer.lap("fwd composite");
   if (timer.on) std::fprintf(stderr, "[mope raster] chunk evals %lld\n", (long long)g_evals.load());
   // 6. pixel counts per Gaussian (reduce the per-pair counts)
-  at::Tensor pixel_count = at::zeros({N}, iopt);
+  at::Tensor pixel_count = at::empty({N}, iopt);
   int* ppc = pixel_count.data_ptr<int>();
+  std::memset(ppc, 0, static_cast<size_t>(N) * sizeof(int));
   for (int64_t i = 0; i < n_isect; ++i) ppc[pids[i]] += pic[i];
 
   timer.lap("fwd pixel counts");
@@ -524,15 +664,15 @@ std::vector<at::Tensor> backward(const at::Tensor& means, const at::Tensor& quat
   float* ppg = pair_grad.data_ptr<float>();
 
   PhaseTimer timer;
-  const int nworkers = std::max(1, at::get_num_threads());
   // 1. per tile, back to front: gradients w.r.t. each pair's 2D parameters
-  dynamic_for(ntiles, work_threads(n_isect, nworkers), [&](int64_t tile, int) {
+  each_dynamic(ntiles, work_threads(n_isect, 4096), [&](int64_t tile) {
     const int64_t off = poff[tile], cnt = poff[tile + 1] - poff[tile];
     if (cnt == 0) return;
     const int tx = static_cast<int>(tile % cam.tiles_x), ty = static_cast<int>(tile / cam.tiles_x);
     const int X0 = tx * TILE, Y0 = ty * TILE;
     const int X1 = std::min(X0 + TILE, W) - 1, Y1 = std::min(Y0 + TILE, H) - 1;
-    alignas(32) float T[TPIX], Tf[TPIX], V0[TPIX], V1[TPIX], V2[TPIX], VD[TPIX], VA[TPIX];
+    // TfVA = T_final (v_alpha - bg . v): the part of dL/da_i that comes from the end of the ray
+    alignas(32) float T[TPIX], TfVA[TPIX], V0[TPIX], V1[TPIX], V2[TPIX], VD[TPIX];
     // BV = sum over the Gaussians behind (already visited) of w_j (c_j . v): the incoming
     // gradient v of a pixel is fixed, so one dot-product buffer replaces four channel buffers
     alignas(32) float BV[TPIX];
@@ -543,15 +683,15 @@ std::vector<at::Tensor> backward(const at::Tensor& means, const at::Tensor& quat
       const int px = X0 + p % TILE, py = Y0 + p / TILE;
       BV[p] = 0.f;
       if (px > X1 || py > Y1) {
-        T[p] = Tf[p] = 1.f; V0[p] = V1[p] = V2[p] = VD[p] = VA[p] = 0.f; lst[p] = 0;
+        T[p] = 1.f; TfVA[p] = V0[p] = V1[p] = V2[p] = VD[p] = 0.f; lst[p] = 0;
         continue;
       }
       const int64_t o = static_cast<int64_t>(py) * W + px;
-      T[p] = Tf[p] = pT[o];
+      T[p] = pT[o];
       V0[p] = pvc[o * 3]; V1[p] = pvc[o * 3 + 1]; V2[p] = pvc[o * 3 + 2];
       VD[p] = pvD[o];
       // d alpha_pix / d a_i = T_final / (1 - a_i); the background term enters with the opposite sign
-      VA[p] = pvA[o] - (bg0 * V0[p] + bg1 * V1[p] + bg2 * V2[p]);
+      TfVA[p] = pT[o] * (pvA[o] - (bg0 * V0[p] + bg1 * V1[p] + bg2 * V2[p]));
       lst[p] = plast[o];
     }
     for (int ch = 0; ch < CHUNKS; ++ch) {
@@ -576,8 +716,10 @@ std::vector<at::Tensor> backward(const at::Tensor& means, const at::Tensor& quat
       if (c0 > c1 || r0 > r1) continue;
       const v8i kk = vsplati(static_cast<int32_t>(k));
       const v8f zero = vsplat(0.f);
-      v8f a_mx = zero, a_my = zero, a_ca = zero, a_cb = zero, a_cc = zero, a_op = zero, a_r = zero,
-          a_g = zero, a_b = zero, a_z = zero;
+      // dL/dsigma moments: conic, mean and opacity gradients are linear in sum vs, sum vs dx,
+      // sum vs dx^2 (dy is fixed per row), so the chunk loop accumulates only those three
+      v8f a_r = zero, a_g = zero, a_b = zero, a_z = zero;
+      v8f acc_v = zero, acc_vx = zero, acc_vxx = zero, acc_vy = zero, acc_vxy = zero, acc_vyy = zero;
       // a chunk none of whose lanes reaches sigma <= ln(255 op) cannot reach alpha >= 1/255:
       // skipped before the exp (small margin: the exact per-lane test follows)
       const float lvl = gd[12] * 1.0001f + 1e-6f;
@@ -586,6 +728,7 @@ std::vector<at::Tensor> backward(const at::Tensor& means, const at::Tensor& quat
         const float dy = my - (Y0 + r + 0.5f);
         // sigma = 0.5 (ca dx^2 + cc dy^2) + cb dx dy = dx (0.5 ca dx + cb dy) + 0.5 cc dy^2
         const float bdy = cb * dy, cdy = 0.5f * cc * dy * dy;
+        v8f rv = zero, rvx = zero;
         for (int h = c0 / LANES; h <= c1 / LANES; ++h) {
           const int ch = r * (TILE / LANES) + h;
           if (k >= chunk_last[ch]) continue;
@@ -603,26 +746,33 @@ std::vector<at::Tensor> backward(const at::Tensor& means, const at::Tensor& quat
           const v8f Tb = Tc * ra;  // transmittance in front of this Gaussian
           const v8f fac = ok ? a * Tb : zero;
           const v8f v0 = vload(V0 + p), v1 = vload(V1 + p), v2 = vload(V2 + p), vd = vload(VD + p);
-          const v8f cv = (cr * v0 + cg * v1) + (cbl * v2 + z * vd);
+          const v8f cv = fmadd(vsplat(cr), v0, fmadd(vsplat(cg), v1, fmadd(vsplat(cbl), v2, z * vd)));
           const v8f bv = vload(BV + p);
           // dL/da_i = T_i (c_i . v) - (sum_{j>i} w_j c_j . v + T_final (v_alpha - bg . v)) / (1 - a_i)
-          const v8f vA = Tb * cv + ra * (vload(Tf + p) * vload(VA + p) - bv);
+          const v8f vA = fmadd(Tb, cv, ra * (vload(TfVA + p) - bv));
           const v8i live = ok & (a_raw <= ALPHA_MAX);  // a clamped alpha has zero gradient
-          const v8f vs = live ? -a_raw * vA : zero;     // dL/dsigma
-          a_r += fac * v0; a_g += fac * v1; a_b += fac * v2; a_z += fac * vd;
-          a_ca += 0.5f * vs * dx * dx;
-          a_cb += vs * dx * dy;
-          a_cc += 0.5f * vs * dy * dy;
-          a_mx += vs * (ca * dx + cb * dy);
-          a_my += vs * (cb * dx + cc * dy);
-          a_op += live ? vis * vA : zero;
-          vstore(BV + p, bv + fac * cv);
+          const v8f vs = live ? -(a_raw * vA) : zero;   // dL/dsigma
+          a_r = fmadd(fac, v0, a_r); a_g = fmadd(fac, v1, a_g);
+          a_b = fmadd(fac, v2, a_b); a_z = fmadd(fac, vd, a_z);
+          const v8f vsx = vs * dx;
+          rv += vs;
+          rvx += vsx;
+          acc_vxx = fmadd(vsx, dx, acc_vxx);
+          vstore(BV + p, fmadd(fac, cv, bv));
           vstore(T + p, ok ? Tb : Tc);
         }
+        acc_v += rv; acc_vy = fmadd(vsplat(dy), rv, acc_vy); acc_vyy = fmadd(vsplat(dy * dy), rv, acc_vyy);
+        acc_vx += rvx; acc_vxy = fmadd(vsplat(dy), rvx, acc_vxy);
       }
-      out[0] = hsum(a_mx); out[1] = hsum(a_my); out[2] = hsum(a_ca); out[3] = hsum(a_cb);
-      out[4] = hsum(a_cc); out[5] = hsum(a_op); out[6] = hsum(a_r); out[7] = hsum(a_g);
-      out[8] = hsum(a_b); out[9] = hsum(a_z);
+      // sigma = 0.5 ca dx^2 + cb dx dy + 0.5 cc dy^2, dx = mx - px, dy = my - py; a = op e^-sigma
+      const float sv = hsum(acc_v), svx = hsum(acc_vx), svy = hsum(acc_vy);
+      out[0] = ca * svx + cb * svy;
+      out[1] = cb * svx + cc * svy;
+      out[2] = 0.5f * hsum(acc_vxx);
+      out[3] = hsum(acc_vxy);
+      out[4] = 0.5f * hsum(acc_vyy);
+      out[5] = -sv / op;  // dL/dop = sum vis vA = -sum vs / op
+      out[6] = hsum(a_r); out[7] = hsum(a_g); out[8] = hsum(a_b); out[9] = hsum(a_z);
     }
   });
 
@@ -637,12 +787,13 @@ std::vector<at::Tensor> backward(const at::Tensor& means, const at::Tensor& quat
 
   timer.lap("bwd pair reduce");
   // 3. per-Gaussian chain rule through the projection (parallel, no shared writes)
-  at::Tensor v_means = at::zeros({N, 3}, fopt);
-  at::Tensor v_quats = at::zeros({N, 4}, fopt);
-  at::Tensor v_ls = at::zeros({N, 3}, fopt);
-  at::Tensor v_logit = at::zeros({N}, fopt);
-  at::Tensor v_colors = at::zeros({N, 3}, fopt);
-  at::Tensor v_view_per = at::zeros({N, 12}, fopt);
+  // at::empty (see forward); culled Gaussians get their zeros in the loop
+  at::Tensor v_means = at::empty({N, 3}, fopt);
+  at::Tensor v_quats = at::empty({N, 4}, fopt);
+  at::Tensor v_ls = at::empty({N, 3}, fopt);
+  at::Tensor v_logit = at::empty({N}, fopt);
+  at::Tensor v_colors = at::empty({N, 3}, fopt);
+  at::Tensor v_view_per = at::empty({N, 12}, fopt);
   const float* pm = means.data_ptr<float>();
   const float* pq = quats.data_ptr<float>();
   const float* ps = log_scales.data_ptr<float>();
@@ -655,14 +806,22 @@ std::vector<at::Tensor> backward(const at::Tensor& means, const at::Tensor& quat
   float* vc = v_colors.data_ptr<float>();
   float* vv = v_view_per.data_ptr<float>();
   const float* R = cam.R;
-  parallel_ftz(N, 1024, [&](int64_t b, int64_t e) {
+  dynamic_for(N, 1024, work_threads(N, 4096), [&](int64_t b, int64_t e, int) {
     Proj<double> P;
     float gd_tmp[GD];
     for (int64_t g = b; g < e; ++g) {
-      if (pr[g] == 0) continue;
+      if (pr[g] == 0) {
+        std::memset(vm + g * 3, 0, 3 * sizeof(float));
+        std::memset(vq + g * 4, 0, 4 * sizeof(float));
+        std::memset(vs + g * 3, 0, 3 * sizeof(float));
+        vo[g] = 0.f;
+        std::memset(vc + g * 3, 0, 3 * sizeof(float));
+        std::memset(vv + g * 12, 0, 12 * sizeof(float));
+        continue;
+      }
       int rx, ry;
-      project_one(cam, pm + g * 3, pq + g * 4, ps + g * 3, pg[g * GD + 5], static_cast<float>(eps2d),
-                  P, gd_tmp, rx, ry);
+      project_one<double, true>(cam, pm + g * 3, pq + g * 4, ps + g * 3, pg[g * GD + 5],
+                                static_cast<float>(eps2d), P, gd_tmp, rx, ry);
       const float* G = g2.data() + g * NG;
       const double op = pg[g * GD + 5];
       vo[g] = G[5] * op * (1.f - op);
