@@ -415,7 +415,8 @@ def table_background(layout: dict, records: dict) -> Table:
         [BG_PSNR, BG_MAE, TAIL_PSNR, TAIL_MAE, GHOST],
         ["BG: non-dynamic pixels of each frame (PSNR in dB, MAE on 8-bit values); Tail: the last "
          "part of the sequence.",
-         "Ghost PSNR: the final map rendered at the true poses vs the clean static background, on "
+         "Ghost PSNR: the final map rendered at the estimated poses (the frame the map lives in) vs the "
+         "clean static background, on "
          "pixels a person covered at some time (synthetic data only)."])
 
 
