@@ -104,6 +104,61 @@ def test_tracker_flags_divergence_when_nothing_overlaps():
     assert torch.equal(res.pose_c2w, torch.eye(4, dtype=torch.float64))
 
 
+def _offset_pair():
+    """(current rgb, depth, render rgb, depth, P0, P1): the current frame is 2.7 cm / 0.9 deg
+    from the render pose P0."""
+    P0 = np.eye(4)
+    xi = torch.tensor([0.015, -0.01, 0.02, 0.01, -0.012, 0.006], dtype=torch.float64)
+    P1 = (torch.from_numpy(P0) @ se3_exp(xi)).numpy()
+    rgb0, d0 = render_room(P0, INTR)
+    rgb1, d1 = render_room(P1, INTR)
+    return _t(rgb1), _t(d1), _t(rgb0), _t(d0), P0, P1
+
+
+def test_tracker_high_residual_is_flagged_not_lost_and_the_median_follows():
+    """A residual far above the running median marks the frame, but does not refuse it (a scene
+    change raises the residual too); once committed, such residuals move the median."""
+    rgb1, d1, rgb0, d0, P0, P1 = _offset_pair()
+    ones = torch.ones(120, 160)
+    tr = Tracker(TrackingConfig())
+    clean = tr.track(rgb1, d1, ones, rgb0, d0, ones, K, torch.from_numpy(P0))
+    assert not clean.lost and not clean.high_residual
+    # history of residuals 10x below this frame's -> flagged; pose still the tracked one
+    tr.history = [clean.residual / 10] * 5
+    noisy_rgb = rgb1 + 0.1 * torch.from_numpy(np.random.default_rng(0).standard_normal(
+        rgb1.shape)).float()
+    res = tr.track(noisy_rgb, d1, ones, rgb0, d0, ones, K, torch.from_numpy(P0))
+    assert res.high_residual and not res.lost, res.reason
+    assert np.linalg.norm(res.pose_c2w.numpy()[:3, 3] - P1[:3, 3]) < 3e-3
+    for _ in range(TrackingConfig().residual_history):
+        tr.commit(res)
+    again = tr.track(noisy_rgb, d1, ones, rgb0, d0, ones, K, torch.from_numpy(P0))
+    assert not again.high_residual  # the median now holds such residuals
+
+
+def test_tracker_recovers_after_consecutive_lost_frames():
+    """With a pose-jump limit below the true motion every frame is 'lost' (the prediction is
+    returned); after max_lost_frames of them the alignment is accepted again (re-anchoring)."""
+    rgb1, d1, rgb0, d0, P0, P1 = _offset_pair()
+    ones = torch.ones(120, 160)
+    cfg = TrackingConfig(max_translation_jump=0.01, max_lost_frames=3)
+    tr = Tracker(cfg)
+    for _ in range(cfg.max_lost_frames):
+        res = tr.track(rgb1, d1, ones, rgb0, d0, ones, K, torch.from_numpy(P0))
+        assert res.lost and "pose jump" in res.reason
+        assert np.allclose(res.pose_c2w.numpy(), P0)
+        tr.commit(res)
+    res = tr.track(rgb1, d1, ones, rgb0, d0, ones, K, torch.from_numpy(P0))
+    assert not res.lost and "recovered" in res.reason
+    assert np.linalg.norm(res.pose_c2w.numpy()[:3, 3] - P1[:3, 3]) < 1e-3
+    tr.commit(res)
+    assert tr.consecutive_lost == 0
+    # a failure that is not a pose jump is never waived
+    tr.consecutive_lost = 10
+    empty = tr.track(rgb1, d1, ones, rgb0, d0, torch.zeros(120, 160), K, torch.from_numpy(P0))
+    assert empty.lost and "valid pixels" in empty.reason
+
+
 # ------------------------------------------------------------------ config
 
 

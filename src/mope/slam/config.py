@@ -104,9 +104,16 @@ class TrackingConfig:
     max_rotation_jump_deg: float = 10.0
     """Divergence: tracked rotation further than this (deg) from the prediction."""
     max_residual_ratio: float = 4.0
-    """Divergence: final weighted residual above this multiple of the running median."""
+    """Suspect: a final weighted residual above this multiple of the running median triggers a
+    second alignment from the last pose (zero motion) and the better of the two is kept. Not a
+    divergence on its own: the residual also rises when the scene changes (a person walks away
+    from where the map still shows them), and refusing those frames froze the map for good."""
     residual_history: int = 20
-    """How many past frames the running median residual uses."""
+    """How many past frames the running median residual uses (every tracked frame enters it)."""
+    max_lost_frames: int = 5
+    """Recovery: after this many consecutive lost frames the next alignment is accepted unless
+    it is non-finite or has too few valid pixels (the pose-jump test is relative to a prediction
+    that no longer holds)."""
     convergence_eps: float = 1e-5
     """Stop a level when the update norm falls below this."""
     depth_max: float = 10.0

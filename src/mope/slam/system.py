@@ -197,6 +197,9 @@ class System:
             else:
                 track = self.tracker.track(rgb, depth, weight, render.color, render.depth,  # 5 track
                                            render.alpha, self.K, pose_pred)
+                if track.high_residual and self.motion.last is not None:
+                    track = self._retry_from_last_pose(rgb, depth, weight, track)
+                self.tracker.commit(track)
             pose = track.pose_c2w.to(self.device)
             tm.lap("tracking")
             p = self.posterior.fuse(m, depth, pose)                                  # 5 re-fuse
@@ -226,6 +229,19 @@ class System:
                 "overlap": overlap, "num_gaussians": len(self.map), **map_info}
         return FrameResult(frame.index, pose.detach().cpu().numpy().astype(np.float64), p, beta,
                            track.lost, is_kf, dict(tm.ms), info)
+
+    def _retry_from_last_pose(self, rgb: Tensor, depth: Tensor, weight: Tensor,
+                              first: TrackResult) -> TrackResult:
+        """Divergence check by a second hypothesis: align again from the last pose (zero motion
+        instead of constant velocity) and keep the lower residual. The weight stays the one
+        fused at the prediction (re-fusing costs more than it changes)."""
+        last = self.motion.last.to(self.device)
+        r = render_map(self.map, last, self.K, self.W, self.H, self.backend)
+        second = self.tracker.track(rgb, depth, weight, r.color, r.depth, r.alpha, self.K, last)
+        if not second.lost and second.residual < first.residual:
+            second.reason = f"retried from the last pose ({first.reason})"
+            return second
+        return first
 
     def _make_keyframe(self, index, pose, rgb, depth, p, beta, feats, m_sem) -> Keyframe:
         hw = self.hw_map

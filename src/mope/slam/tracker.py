@@ -40,6 +40,9 @@ class TrackResult:
     exposure: tuple[float, float]
     iterations: int
     info: dict = field(default_factory=dict)
+    high_residual: bool = False
+    """The residual is far above the running median (``max_residual_ratio``): the caller may try
+    a second alignment from another starting pose (``System`` retries from the last pose)."""
 
 
 def to_gray(rgb: Tensor) -> Tensor:
@@ -278,14 +281,17 @@ class Tracker:
     def __init__(self, cfg: TrackingConfig) -> None:
         self.cfg = cfg
         self.history: list[float] = []
+        self.consecutive_lost = 0
 
     def track(self, rgb: Tensor, depth: Tensor, weight: Tensor, render_rgb: Tensor,
               render_depth: Tensor, render_alpha: Tensor, K: Tensor, pose_pred_c2w: Tensor
               ) -> TrackResult:
         """Track frame t against the render at the predicted pose. rgb (H,W,3), depth (H,W),
-        weight (H,W) = (1-p_t) w_t, render_* at ``pose_pred_c2w`` (4,4). Divergence (too few
-        valid pixels, residual far above the running median, pose jump) returns the prediction
-        with ``lost=True``."""
+        weight (H,W) = (1-p_t) w_t, render_* at ``pose_pred_c2w`` (4,4). Divergence (non-finite
+        solution, too few valid pixels, pose jump) returns the prediction with ``lost=True``;
+        after ``max_lost_frames`` lost frames in a row the pose-jump test is waived (recovery).
+        A residual far above the running median only sets ``high_residual``. Call ``commit``
+        with the result the caller keeps."""
         cfg = self.cfg
         # un-premultiply: where alpha < 1 the render's colour is darkened by the missing mass
         a = render_alpha.detach()
@@ -301,18 +307,30 @@ class Tracker:
         jump_r = math.degrees(math.acos(cos))
         med = float(torch.tensor(self.history).median()) if len(self.history) >= 3 else None
         reason = ""
+        recovering = self.consecutive_lost >= cfg.max_lost_frames
         if not math.isfinite(info["chi2"]) or not torch.isfinite(T).all():
             reason = "non-finite solution"
         elif frac < cfg.min_valid_fraction:
             reason = f"too few valid pixels ({frac:.1%})"
-        elif jump_t > cfg.max_translation_jump or jump_r > cfg.max_rotation_jump_deg:
+        elif (jump_t > cfg.max_translation_jump or jump_r > cfg.max_rotation_jump_deg) \
+                and not recovering:
             reason = f"pose jump {jump_t * 100:.1f} cm / {jump_r:.1f} deg vs prediction"
-        elif med is not None and info["chi2"] > cfg.max_residual_ratio * med:
-            reason = f"residual {info['chi2']:.3g} > {cfg.max_residual_ratio} x median {med:.3g}"
         lost = bool(reason)
-        if not lost:
-            self.history.append(info["chi2"])
-            self.history = self.history[-cfg.residual_history:]
+        high = (not lost and med is not None and info["chi2"] > cfg.max_residual_ratio * med)
+        if high:
+            reason = f"high residual {info['chi2']:.3g} > {cfg.max_residual_ratio} x median {med:.3g}"
+        elif not lost and recovering:
+            reason = f"recovered after {self.consecutive_lost} lost frames"
         return TrackResult(pose_pred_c2w.to(torch.float64).clone() if lost else pose, lost, reason,
                            info["chi2"], frac, (float(ab[0]), float(ab[1])), info["iterations"],
-                           {"jump_t": jump_t, "jump_r_deg": jump_r})
+                           {"jump_t": jump_t, "jump_r_deg": jump_r}, high)
+
+    def commit(self, result: TrackResult) -> None:
+        """Record the result the caller keeps: its residual enters the running median (so the
+        median follows the scene) unless it is lost; lost results count toward recovery."""
+        if result.lost:
+            self.consecutive_lost += 1
+            return
+        self.consecutive_lost = 0
+        self.history.append(result.residual)
+        self.history = self.history[-self.cfg.residual_history:]
