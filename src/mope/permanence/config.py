@@ -7,6 +7,7 @@ import math
 from dataclasses import asdict, dataclass, fields
 
 FUSION_FORMS = ("reference", "paper")
+WARP_BACKENDS = ("auto", "torch", "cpu")
 
 
 @dataclass
@@ -50,6 +51,9 @@ class PermanenceConfig:
     """Occlusion test, absolute part in metres (see ``occlusion_rel``)."""
     filter_scale: float = 1.0
     """Resolution factor of the warp (1 = image resolution, 0.5 = half, ...)."""
+    warp_backend: str = "auto"
+    """Implementation of the warp (``warp_log_odds(backend=...)``): "auto" (the fused C++ kernel for
+    float32 CPU tensors, else torch), "torch" (the reference, any device) or "cpu" (the kernel)."""
 
     # --- tracking / mapping weights ------------------------------------------------------------------
     mapping_min_static: float = 1e-4
@@ -115,6 +119,7 @@ class PermanenceConfig:
         check("occlusion_rel", self.occlusion_rel >= 0, ">= 0")
         check("occlusion_abs", self.occlusion_abs >= 0, ">= 0")
         check("filter_scale", 0.0 < self.filter_scale <= 1.0, "in (0, 1]")
+        check("warp_backend", self.warp_backend in WARP_BACKENDS, f"one of {WARP_BACKENDS}")
         check("mapping_min_static", 0.0 < self.mapping_min_static <= 1.0, "in (0, 1]")
         check("tau_ins", 0.0 < self.tau_ins <= 1.0, "in (0, 1]")
         check("eta", 0.0 <= self.eta <= 1.0, "in [0, 1]")

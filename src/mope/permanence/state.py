@@ -86,7 +86,8 @@ class PosteriorState:
             L_w, valid = warp_log_odds(self._L, depth, self._pose, pose, self.K, self._depth,
                                        occlusion_rel=self.cfg.occlusion_rel,
                                        occlusion_abs=self.cfg.occlusion_abs,
-                                       scale=self.cfg.filter_scale)
+                                       scale=self.cfg.filter_scale,
+                                       backend=self.cfg.warp_backend)
         L, p = _fuse(m, L_w, valid, self.cfg)
         self._pending = (L, depth, pose)
         self.last_valid = valid

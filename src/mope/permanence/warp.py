@@ -10,19 +10,65 @@ The unproject/transform/project chain is written out in plain torch rather than 
 ``kornia.geometry.depth.warp_frame_depth`` because we need the validity mask and the occlusion
 test (kornia returns only the sampled image), the +0.5 pixel-centre convention, and CPU speed
 (this runs twice per frame); the tests check both agree where they are comparable.
+
+Two implementations of the core on the filter grid (``backend``): the plain torch one below (the
+reference; any device and dtype) and a fused C++ CPU kernel (``csrc/warp.cpp``, built once and
+cached by ``mope._native``) that does the same float32 arithmetic in one pass per pixel, ~3x
+faster at 320x240 on one CPU core (~0.4 vs ~1.4 ms) because the torch path is dominated by
+per-op overhead; "auto" picks it for float32 CPU tensors.
 """
 
 from __future__ import annotations
+
+import warnings
+from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from mope import _native
 from mope.geometry import invert_pose
 
-from .config import PermanenceConfig
+from .config import WARP_BACKENDS, PermanenceConfig
 
 _DEFAULT = PermanenceConfig()
+
+BACKENDS = WARP_BACKENDS
+_SOURCES = [Path(__file__).parent / "csrc" / "warp.cpp"]
+_WHAT = "mope permanence warp (backend='cpu')"
+_kernel = None
+_kernel_error: str | None = None  # why the C++ kernel could not be loaded ("auto" then uses torch)
+
+
+def _kernel_cflags() -> list[str]:
+    # -ffp-contract=off: the compiler fuses no multiply-add on its own, so every float32 operation
+    # rounds like the torch path's separate ops (the kernel uses FMA explicitly only where ATen's
+    # grid_sample does); no -ffast-math (NaN depth must fail the validity tests).
+    return ["-O3", "-ffp-contract=off", "-fno-math-errno"] + _native.simd_cflags()
+
+
+def load_kernel():
+    """The C++ warp kernel module (built on first use, ~30 s; then cached on disk). Raises
+    RuntimeError when no C++ compiler is installed, or the build's error."""
+    global _kernel
+    if _kernel is None:
+        _kernel = _native.load_extension("mope_warp", _SOURCES, _kernel_cflags(), what=_WHAT)
+    return _kernel
+
+
+def _auto_kernel():
+    """The kernel for backend="auto", or None (after one warning) where it cannot be built."""
+    global _kernel_error
+    if _kernel_error is not None:
+        return None
+    try:
+        return load_kernel()
+    except Exception as e:  # no compiler or a failed build: the torch path gives the same result
+        _kernel_error = f"{type(e).__name__}: {e}"
+        warnings.warn("warp_log_odds: C++ kernel unavailable, using the torch path "
+                      f"({_kernel_error})", RuntimeWarning, stacklevel=3)
+        return None
 
 
 def _as_batch(name: str, x: Tensor, tail: tuple[int, ...] | int, B: int | None = None) -> Tensor:
@@ -69,7 +115,7 @@ def warp_log_odds(L_prev: Tensor, depth_cur: Tensor, pose_prev_c2w: Tensor, pose
                   K: Tensor, depth_prev: Tensor | None = None, *,
                   occlusion_rel: float = _DEFAULT.occlusion_rel,
                   occlusion_abs: float = _DEFAULT.occlusion_abs,
-                  scale: float = 1.0) -> tuple[Tensor, Tensor]:
+                  scale: float = 1.0, backend: str = "auto") -> tuple[Tensor, Tensor]:
     """Warp the previous log-odds into the current frame.
 
     Args:
@@ -92,12 +138,19 @@ def warp_log_odds(L_prev: Tensor, depth_cur: Tensor, pose_prev_c2w: Tensor, pose
             depths resampled nearest, so no depth is blended across edges; K scaled), samples the
             full-resolution L_prev, and upsamples the result to (H, W) (bilinear for L, nearest
             for validity).
+        backend: "torch" (the reference implementation, any device/dtype, differentiable), "cpu"
+            (the fused C++ kernel; needs float32 L_prev, every tensor on the CPU, no gradient, and
+            a C++ compiler for the first build) or "auto" (the C++ kernel where those hold and it
+            builds, else torch). Both give the same result (up to float rounding differences inside
+            torch's kernels; bit-identical where tested).
 
     Returns:
         (L_warped, valid): (H, W) or (B, H, W) like L_prev. L_warped is 0 where not valid. Invalid:
         no current depth, behind the previous camera, projecting outside the previous image, or
         occluded in the previous frame.
     """
+    if backend not in BACKENDS:
+        raise ValueError(f"warp_log_odds: backend must be one of {BACKENDS}, got {backend!r}")
     was_2d = isinstance(L_prev, Tensor) and L_prev.dim() == 2
     L = _as_batch("L_prev", L_prev, 2)
     if not L.is_floating_point():
@@ -126,6 +179,19 @@ def warp_log_odds(L_prev: Tensor, depth_cur: Tensor, pose_prev_c2w: Tensor, pose
     else:
         Ks = Kb
 
+    kernel = None
+    if backend != "torch":
+        tensors = [t for t in (L, D, Dp, Tp, Tc, Kb) if t is not None]
+        on_cpu = all(t.device.type == "cpu" for t in tensors)
+        # the kernel has no backward; the torch path is differentiable (through grid_sample)
+        needs_grad = torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
+        if on_cpu and dt == torch.float32 and not needs_grad:
+            kernel = load_kernel() if backend == "cpu" else _auto_kernel()
+        elif backend == "cpu":
+            raise ValueError("warp_log_odds: backend='cpu' needs float32 L_prev and CPU tensors "
+                             f"that need no gradient, got {dt} on {dev}"
+                             + (" requiring grad" if needs_grad else ""))
+
     # Written for speed on CPU, where each full-size op costs ~10 us at 320x240 (boolean ops and
     # masking more): in-place where possible, and validity is a single comparison of a float
     # "margin" that is > 0 only where every condition holds (the min of signed margins; NaN from
@@ -136,10 +202,18 @@ def warp_log_odds(L_prev: Tensor, depth_cur: Tensor, pose_prev_c2w: Tensor, pose
     # g = 2u/W - 1 (u = pixel coordinate, centres at +0.5, align_corners=False) into the rows:
     # G = (z gx, z gy, z). Per component with x (B, 1, w), y (B, h, 1) broadcast, because a 3x3
     # matmul over h*w points is ~10x slower on CPU.
-    x, y = _pixel_rays(h, w, Ks)
     S = torch.tensor([[2.0 / W, 0.0, -1.0], [0.0, 2.0 / H, -1.0], [0.0, 0.0, 1.0]], device=dev, dtype=dt)
     A = S @ Kb @ T[:, :3, :3]  # (B, 3, 3)
     a0 = (S @ Kb @ T[:, :3, 3:])[..., 0]  # (B, 3)
+    if kernel is not None:  # the fused C++ kernel does all of the rest below in one pass
+        if Dp is not None and (h, w) != (H, W):
+            Dp = F.interpolate(Dp[:, None], size=(h, w), mode="nearest-exact")[:, 0]
+        Lw, valid = kernel.warp(L.contiguous(), D.contiguous(),
+                                L.new_empty(0) if Dp is None else Dp.contiguous(),
+                                Ks.contiguous(), A.contiguous(), a0.contiguous(),
+                                float(occlusion_rel), float(occlusion_abs))
+        return _finish(Lw, valid, H, W, was_2d)
+    x, y = _pixel_rays(h, w, Ks)
 
     def comp(i: int) -> Tensor:
         ray = (A[:, i, 0, None, None] * x + A[:, i, 2, None, None]) + A[:, i, 1, None, None] * y
@@ -167,7 +241,9 @@ def warp_log_odds(L_prev: Tensor, depth_cur: Tensor, pose_prev_c2w: Tensor, pose
         if (h, w) != (H, W):  # occlusion test on the filter grid too (normalised coords agree)
             Dp = F.interpolate(Dp[:, None], size=(h, w), mode="nearest-exact")[:, 0]
         hp, wp = Dp.shape[-2:]
+        # (+ 0.0 turns the -0.0 of a -inf depth into +0.0, so it stays a hole, not an occluder)
         inv = torch.reciprocal(Dp).nan_to_num_(nan=0.0, posinf=0.0, neginf=0.0).clamp_min_(0.0)
+        inv = inv.add_(0.0)
         inv_max = torch.maximum(torch.maximum(inv[:, :-1, :-1], inv[:, :-1, 1:]),
                                 torch.maximum(inv[:, 1:, :-1], inv[:, 1:, 1:]))  # (B, hp-1, wp-1)
         # cell (j, i) of inv_max covers pixels j..j+1, i..i+1; as an image of (wp-1) x (hp-1)
@@ -181,10 +257,15 @@ def warp_log_odds(L_prev: Tensor, depth_cur: Tensor, pose_prev_c2w: Tensor, pose
         margin = torch.minimum(margin, occ_margin.add_(1e-12))  # inf (hole) stays inf
     valid = margin > 0
     Lw = Lw.mul_(valid)
+    return _finish(Lw, valid, H, W, was_2d)
 
-    if (h, w) != (H, W):
+
+def _finish(Lw: Tensor, valid: Tensor, H: int, W: int, was_2d: bool) -> tuple[Tensor, Tensor]:
+    """(B, h, w) filter-grid result -> (B, H, W) (or (H, W) for unbatched input)."""
+    if tuple(Lw.shape[-2:]) != (H, W):
         Lw = F.interpolate(Lw[:, None], size=(H, W), mode="bilinear", align_corners=False)[:, 0]
-        valid = F.interpolate(valid[:, None].to(dt), size=(H, W), mode="nearest-exact")[:, 0] > 0.5
+        valid = F.interpolate(valid[:, None].to(Lw.dtype), size=(H, W),
+                              mode="nearest-exact")[:, 0] > 0.5
         Lw = Lw * valid
     if was_2d:
         return Lw[0], valid[0]

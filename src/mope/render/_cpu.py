@@ -1,87 +1,48 @@
-"""The ``cpu`` backend: builds (once, cached) and calls the C++ kernel in ``csrc/rasterize.cpp``.
-
-The build directory is ``~/.cache/mope/torch_extensions/<hash>`` where the hash covers the sources,
-the torch version and the compiler flags, so every process (pytest included) reuses one build.
+"""The ``cpu`` backend: builds (once, cached, see ``mope._native``) and calls the C++ kernel in
+``csrc/rasterize.cpp``.
 """
 
 from __future__ import annotations
 
-import hashlib
-import os
-import shutil
-import threading
 from pathlib import Path
 
 import torch
 from torch import Tensor
 
+from mope import _native
+
 _CSRC = Path(__file__).parent / "csrc"
 _SOURCES = [_CSRC / "rasterize.cpp"]
-_lock = threading.Lock()
+_WHAT = "mope cpu rasteriser"
 _module = None
 
 #: 2D covariance dilation in pixels (gsplat's ``eps2d``), the low-pass filter of the EWA splat.
 EPS2D = 0.3
 
 
-def _cpu_flags() -> set[str]:
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return set()
-    for line in text.splitlines():
-        if line.startswith("flags"):
-            return set(line.split(":", 1)[1].split())
-    return set()
-
-
 def _cflags() -> list[str]:
-    # No -march=native (a cached build must stay portable across the machines that share the
-    # cache) and no -ffast-math (it breaks NaN handling and the exact skip/stop comparisons).
-    # AVX2+FMA only when this CPU has them; they are part of the cache key.
+    # No -ffast-math (it breaks NaN handling and the exact skip/stop comparisons).
     # -ffp-contract=off: forward and backward must take identical skip/stop decisions, so the
     # same expression must round the same way in vectorised and scalar loop tails.
-    flags = ["-O3", "-ffp-contract=off", "-fno-math-errno"]
-    if {"avx2", "fma"} <= _cpu_flags():
-        flags += ["-mavx2", "-mfma"]
-    return flags
+    return ["-O3", "-ffp-contract=off", "-fno-math-errno"] + _native.simd_cflags()
 
 
 def _compiler() -> str | None:
-    for name in (os.environ.get("CXX"), "c++", "g++", "clang++"):
-        if name and shutil.which(name):
-            return name
-    return None
+    return _native.compiler()
 
 
 def build_dir() -> Path:
-    h = hashlib.sha256()
-    for src in _SOURCES:
-        h.update(src.read_bytes())
-    h.update(torch.__version__.encode())
-    h.update(" ".join(_cflags()).encode())
-    root = Path(os.environ.get("MOPE_CACHE", Path.home() / ".cache" / "mope")) / "torch_extensions"
-    return root / h.hexdigest()[:16]
+    return _native.build_dir(_SOURCES, _cflags())
 
 
 def load_extension():
     """Build (first call only, ~1 min) or load the cached C++ extension."""
     global _module
-    if _module is not None:
-        return _module
-    with _lock:
-        if _module is not None:
-            return _module
-        if _compiler() is None:
-            raise RuntimeError(
-                "mope cpu rasteriser needs a C++ compiler: apt-get install g++ (or build-essential)")
-        from torch.utils.cpp_extension import load
-
-        d = build_dir()
-        d.mkdir(parents=True, exist_ok=True)
-        _module = load(name=f"mope_raster_{d.name}", sources=[str(s) for s in _SOURCES],
-                       extra_cflags=_cflags(), build_directory=str(d), verbose=False)
-        return _module
+    if _module is None:
+        if _compiler() is None:  # checked here as well so that the lookup can be stubbed in tests
+            raise RuntimeError(_native.NO_COMPILER.format(what=_WHAT))
+        _module = _native.load_extension("mope_raster", _SOURCES, _cflags(), what=_WHAT)
+    return _module
 
 
 def compiler_available() -> bool:
