@@ -125,3 +125,23 @@ def test_cli_run_and_bad_key(static_seq, tmp_path, capsys):
     err = capsys.readouterr().err
     assert "mapping.bogus" in err and "iterations" in err
     assert run_main(["--data", str(tmp_path / "missing"), "--out", str(tmp_path / "y")]) == 2
+
+
+def test_uncertainty_model_trains_on_every_tracked_frame(static_seq):
+    """mapping.frame_uncertainty_steps Adam steps per tracked frame (also between keyframes);
+    0 trains on keyframes only."""
+    from mope.slam.api import open_for_slam
+    from mope.slam.system import System
+
+    for steps in (2, 0):
+        cfg = apply_overrides(SlamConfig(), {**FAST, "mapping.frame_uncertainty_steps": steps})
+        seq = open_for_slam(static_seq, cfg)
+        system = System(cfg, seq.intrinsics)
+        seen = []
+        for i in range(4):
+            before = system.uncertainty.steps
+            res = system.process(seq[i])
+            seen.append((res.is_keyframe, res.lost, system.uncertainty.steps - before))
+        tracked_non_kf = [d for kf, lost, d in seen[1:] if not kf and not lost]
+        assert tracked_non_kf, seen
+        assert all(d == steps for d in tracked_non_kf), seen

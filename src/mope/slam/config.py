@@ -183,6 +183,11 @@ class MappingConfig:
     """Upper clamp of the mapping weight 0.5 / beta~^2 (beta clipped at 0.1 gives up to 50)."""
     uncertainty_steps: int = 1
     """Uncertainty-model training steps per mapping iteration (lambda_u L_unc, renders detached)."""
+    frame_uncertainty_steps: int = 3
+    """Uncertainty-model training steps on every tracked frame, against the map rendered at the
+    tracked pose (mapping resolution). Keyframe-only training learns too late: a person who
+    walks in between two keyframes is inserted by the next one before the model has ever seen
+    their residual against the known background. 0: keyframes only (WildGS-SLAM)."""
     densify_every: int = 10
     """Densify/prune every this many mapping iterations."""
     densify_grad: float = 2e-4

@@ -125,7 +125,12 @@ class Mapper:
         if cfg.ssim_weight > 0:
             l_rgb = l_rgb + cfg.ssim_weight * (1 - _ssim_map(color, kf.rgb)) / 2
         valid = kf.depth > 0
-        l_depth = torch.where(valid, (r.depth * r.alpha - kf.depth).abs(), torch.zeros_like(l1))
+        # expected L1 error of a pixel showing the surface at D^ with probability alpha and
+        # nothing (depth 0) otherwise: minimised by D^ = D for any alpha, and it pulls alpha up
+        # where the depth agrees. (|alpha D^ - D| settles at D^ = D / alpha, behind the surface:
+        # ~1 cm at 2.5 m, a bias frame-to-model tracking then inherits.)
+        l_depth = torch.where(valid, r.alpha * (r.depth - kf.depth).abs()
+                              + (1 - r.alpha) * kf.depth, torch.zeros_like(l1))
         if kf.feats is not None:
             kf.beta = self.unc.predict(kf.feats, (self.h, self.w))
         omega = mapping_weight(kf.beta, kf.p, cfg, self.perm)

@@ -4,6 +4,7 @@
     read -> predict pose (constant velocity) -> render map at the prediction
     -> beta_t (uncertainty model) -> w_t, m_t (+ semantic prior) -> warp + fuse (predicted pose)
     -> track with (1 - p_t) w_t -> re-fuse with the tracked pose, commit
+    -> train the uncertainty model on this frame (against the map at the tracked pose)
     -> keyframe? -> gate / insert / map / train uncertainty / cleanup
 """
 
@@ -211,6 +212,10 @@ class System:
                 float((render.alpha[valid] > 0.5).float().mean())
             is_kf, kf_reason = (False, "lost") if track.lost else \
                 self.keyframes.is_keyframe(frame.index, pose, overlap)              # 6 keyframe?
+        if not first and not track.lost:                                  # train beta model
+            self.mapper.train_uncertainty(feats, pose, _resize(rgb, self.hw_map),
+                                          _resize_depth(depth, self.hw_map))
+        tm.lap("uncertainty")
         map_info: dict = {}
         if is_kf:
             kf = self._make_keyframe(frame.index, pose, rgb, depth, p, beta, feats, m_sem)
