@@ -6,7 +6,8 @@ Mapping loss per pixel u of a keyframe (DESIGN.md section 3):
 
     L_map = mean_u  omega(u) [ alpha L_rgb(u) + (1 - alpha) L_depth(u) ],
     omega(u) = 0.5 / beta~(u)^2   (beta~ = mapping_beta(beta, p), clamped; 0 below a floor)
-    L_rgb  = (1 - s) |I^ - I|_1 + s (1 - SSIM(I^, I)) / 2,   L_depth = |alpha^ D^ - D| (valid D)
+    L_rgb  = (1 - s) |I^ - I|_1 + s (1 - SSIM(I^, I)) / 2,
+    L_depth = alpha^ |D^ - D| + (1 - alpha^) D   (valid D; D^ the expected depth)
 
 The uncertainty model is trained on the same renders (detached), lambda_u L_unc.
 """
@@ -142,6 +143,17 @@ class Mapper:
                                    r.alpha.detach())
                 self.unc.step(lu)
         return loss
+
+    def train_uncertainty(self, feats: Tensor, pose_c2w: Tensor, rgb: Tensor, depth: Tensor) -> None:
+        """``frame_uncertainty_steps`` steps of the uncertainty loss on one tracked frame: the map
+        rendered (no grad) at its pose against the frame. rgb (h,w,3), depth (h,w) at mapping
+        resolution; feats (C,h',w')."""
+        if self.cfg.frame_uncertainty_steps <= 0 or len(self.map) == 0:
+            return
+        with torch.no_grad():
+            r = render_map(self.map, pose_c2w, self.K, self.w, self.h, self.backend)
+        self.unc.train_step(feats, r.color, rgb, r.depth, depth, r.alpha,
+                            iters=self.cfg.frame_uncertainty_steps)
 
     def _optimizer(self) -> torch.optim.Optimizer:
         c = self.cfg
