@@ -292,3 +292,25 @@ def test_insertion_respects_keep_mask():
     m2.insert(kf)
     uv2, _ = project(g2.means.detach()[1:], Km)
     assert float(uv2[:, 0].min()) < 2.0
+
+
+def test_depth_loss_is_minimised_at_the_observed_depth_for_any_opacity():
+    """argmin over D^ of L_depth is D whatever alpha is (the accumulated form |alpha D^ - D|
+    would put it at D / alpha), it falls as alpha rises where the depth agrees, and holes are 0."""
+    from mope.slam.mapper import depth_loss
+
+    D = torch.tensor([2.5])
+    cand = torch.linspace(2.0, 3.5, 1501)
+    for a in (0.3, 0.7, 0.95):
+        alpha = torch.full_like(cand, a)
+        best = cand[depth_loss(cand, alpha, D.expand_as(cand)).argmin()]
+        assert float(best) == pytest.approx(2.5, abs=1e-3)
+        if a == 0.95:  # (D / alpha lies outside the candidates for the others)
+            acc = cand[(alpha * cand - D).abs().argmin()]
+            assert float(acc) == pytest.approx(2.5 / a, abs=2e-3)
+    a = torch.tensor([0.2, 0.6, 1.0], requires_grad=True)
+    loss = depth_loss(torch.full((3,), 2.5), a, torch.full((3,), 2.5))
+    assert torch.allclose(loss, torch.tensor([2.0, 1.0, 0.0]))
+    loss.sum().backward()
+    assert (a.grad < 0).all()  # more opacity, less loss
+    assert depth_loss(torch.ones(2), torch.ones(2) * 0.5, torch.tensor([0.0, -1.0])).eq(0).all()

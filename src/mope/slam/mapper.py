@@ -38,6 +38,17 @@ def _ssim_map(a: Tensor, b: Tensor, window: int = 7) -> Tensor:
     return s[0].mean(0)
 
 
+def depth_loss(depth_hat: Tensor, alpha: Tensor, depth: Tensor) -> Tensor:
+    """L_depth = alpha |D^ - D| + (1 - alpha) D where D > 0, else 0; all (h,w) -> (h,w).
+
+    The expected L1 error of a pixel that shows the surface at the expected depth D^ with
+    probability alpha and nothing (depth 0) otherwise: minimised by D^ = D for any alpha, and it
+    pulls alpha up where the depth agrees. (|alpha D^ - D| settles at D^ = D / alpha, behind the
+    surface: ~1 cm at 2.5 m, a bias that frame-to-model tracking inherits.)"""
+    return torch.where(depth > 0, alpha * (depth_hat - depth).abs() + (1 - alpha) * depth,
+                       torch.zeros_like(depth))
+
+
 def mapping_weight(beta: Tensor, p: Tensor, cfg: MappingConfig, perm: PermanenceConfig) -> Tensor:
     """omega = 0.5 / beta~^2 with beta~ = mapping_beta(beta, p): clamped at max_mapping_weight,
     zero below min_mapping_weight. (h,w) -> (h,w)."""
@@ -125,13 +136,7 @@ class Mapper:
         l_rgb = (1 - cfg.ssim_weight) * l1
         if cfg.ssim_weight > 0:
             l_rgb = l_rgb + cfg.ssim_weight * (1 - _ssim_map(color, kf.rgb)) / 2
-        valid = kf.depth > 0
-        # expected L1 error of a pixel showing the surface at D^ with probability alpha and
-        # nothing (depth 0) otherwise: minimised by D^ = D for any alpha, and it pulls alpha up
-        # where the depth agrees. (|alpha D^ - D| settles at D^ = D / alpha, behind the surface:
-        # ~1 cm at 2.5 m, a bias frame-to-model tracking then inherits.)
-        l_depth = torch.where(valid, r.alpha * (r.depth - kf.depth).abs()
-                              + (1 - r.alpha) * kf.depth, torch.zeros_like(l1))
+        l_depth = depth_loss(r.depth, r.alpha, kf.depth)
         if kf.feats is not None:
             kf.beta = self.unc.predict(kf.feats, (self.h, self.w))
         omega = mapping_weight(kf.beta, kf.p, cfg, self.perm)
