@@ -241,9 +241,10 @@ class SlamConfig:
     num_overlay_frames: int = 6
     """Posterior / uncertainty overlays written for this many sampled frames."""
     ablation: AblationConfig = field(default_factory=AblationConfig)
-    permanence: PermanenceConfig = field(default_factory=lambda: PermanenceConfig(filter_scale=0.5))
-    """Motion Permanence; the warp runs at half resolution (DESIGN section 3: "run it at reduced
-    resolution when that is faster"), which keeps the filter within ~1-2 % of the frame time."""
+    permanence: PermanenceConfig = field(default_factory=PermanenceConfig)
+    """Motion Permanence. The warp runs at full resolution: with the fused C++ kernel that is the
+    fastest setting on CPU (~1 ms at 320x240; a reduced filter_scale adds the resampling around
+    the kernel and is slower), and on CUDA it is cheap anyway."""
     uncertainty: UncertaintyConfig = field(default_factory=UncertaintyConfig)
     semantic: SemanticConfig = field(default_factory=_default_semantic)
     """Semantic prior source (used when ablation.semantic_prior is on and kind != none)."""
