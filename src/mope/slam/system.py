@@ -212,13 +212,13 @@ class System:
                 float((render.alpha[valid] > 0.5).float().mean())
             is_kf, kf_reason = (False, "lost") if track.lost else \
                 self.keyframes.is_keyframe(frame.index, pose, overlap)              # 6 keyframe?
+        rgb_map, depth_map = _resize(rgb, self.hw_map), _resize_depth(depth, self.hw_map)
         if not first and not track.lost:                                  # train beta model
-            self.mapper.train_uncertainty(feats, pose, _resize(rgb, self.hw_map),
-                                          _resize_depth(depth, self.hw_map))
+            self.mapper.train_uncertainty(feats, pose, rgb_map, depth_map)
         tm.lap("uncertainty")
         map_info: dict = {}
         if is_kf:
-            kf = self._make_keyframe(frame.index, pose, rgb, depth, p, beta, feats, m_sem)
+            kf = self._make_keyframe(frame.index, pose, rgb_map, depth_map, p, beta, feats, m_sem)
             self.keyframes.add(kf)
             map_info = self.mapper.map_keyframe(kf, self.keyframes.window(),        # 6 map
                                                 self.keyframes.evidence_set())
@@ -248,10 +248,11 @@ class System:
             return second
         return first
 
-    def _make_keyframe(self, index, pose, rgb, depth, p, beta, feats, m_sem) -> Keyframe:
+    def _make_keyframe(self, index, pose, rgb_map, depth_map, p, beta, feats, m_sem) -> Keyframe:
+        """rgb_map, depth_map already at mapping resolution; p, beta, m_sem at input resolution."""
         hw = self.hw_map
         return Keyframe(index=index, pose_c2w=pose.to(torch.float64).clone(),
-                        rgb=_resize(rgb, hw).contiguous(), depth=_resize_depth(depth, hw),
+                        rgb=rgb_map.contiguous(), depth=depth_map,
                         p=_resize(p, hw), beta=_resize(beta, hw), feats=feats,
                         m_sem=None if m_sem is None else _resize(m_sem.float(), hw) > 0.5)
 
