@@ -314,3 +314,25 @@ def test_depth_loss_is_minimised_at_the_observed_depth_for_any_opacity():
     loss.sum().backward()
     assert (a.grad < 0).all()  # more opacity, less loss
     assert depth_loss(torch.ones(2), torch.ones(2) * 0.5, torch.tensor([0.0, -1.0])).eq(0).all()
+
+
+def test_constant_velocity_holds_the_last_tracked_pose_through_losses():
+    """Tracked poses extrapolate; a lost frame drops the velocity (the prediction stays at the
+    last tracked pose instead of running away); the first tracked pose after a loss starts from
+    zero velocity."""
+    from mope.slam.system import ConstantVelocity
+
+    step = se3_exp(torch.tensor([0.01, 0.0, 0.0, 0.0, 0.02, 0.0], dtype=torch.float64))
+    cv = ConstantVelocity()
+    P0 = torch.eye(4, dtype=torch.float64)
+    cv.update(P0)
+    cv.update(P0 @ step)
+    assert torch.allclose(cv.predict(), P0 @ step @ step)
+    for _ in range(3):  # lost frames: their (predicted) pose is reported but does not move it
+        cv.update(cv.predict(), tracked=False)
+        assert torch.allclose(cv.predict(), P0 @ step)
+    P_rec = P0 @ step @ step @ step @ step
+    cv.update(P_rec)
+    assert torch.allclose(cv.predict(), P_rec)  # zero velocity right after the loss
+    cv.update(P_rec @ step)
+    assert torch.allclose(cv.predict(), P_rec @ step @ step)

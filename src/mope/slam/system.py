@@ -55,11 +55,18 @@ class FrameResult:
 
 
 class ConstantVelocity:
-    """Pose prediction T_t = T_{t-1} (T_{t-2}^-1 T_{t-1}) (identity before two poses exist)."""
+    """Pose prediction T_t = T_{t-1} (T_{t-2}^-1 T_{t-1}) (identity before two poses exist).
+
+    Only reliably tracked poses move it. A lost frame drops the velocity and the prediction
+    stays at the last tracked pose: extrapolating an untracked pose compounds -- each lost frame
+    moves the prediction further from where the map can be rendered, until nothing overlaps. The
+    first tracked frame after a loss starts again from zero velocity (its displacement spans
+    several frames)."""
 
     def __init__(self) -> None:
         self.prev: Tensor | None = None
         self.last: Tensor | None = None
+        self._after_loss = False
 
     def predict(self) -> Tensor:
         if self.last is None:
@@ -68,8 +75,15 @@ class ConstantVelocity:
             return self.last.clone()
         return self.last @ (torch.linalg.inv(self.prev) @ self.last)
 
-    def update(self, pose: Tensor) -> None:
-        self.prev, self.last = self.last, pose.detach().to(torch.float64).cpu().clone()
+    def update(self, pose: Tensor, tracked: bool = True) -> None:
+        if not tracked:
+            self.prev = None
+            self._after_loss = True
+            return
+        pose = pose.detach().to(torch.float64).cpu().clone()
+        self.prev = None if self._after_loss else self.last
+        self.last = pose
+        self._after_loss = False
 
 
 def _resize(x: Tensor, hw: tuple[int, int]) -> Tensor:
@@ -223,7 +237,7 @@ class System:
             map_info = self.mapper.map_keyframe(kf, self.keyframes.window(),        # 6 map
                                                 self.keyframes.evidence_set())
         tm.lap("mapping")
-        self.motion.update(pose)
+        self.motion.update(pose, tracked=not track.lost)
         tm.ms["total"] = (time.perf_counter() - t0) * 1000
         self.frames += 1
         self.lost_frames += int(track.lost)
