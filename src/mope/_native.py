@@ -38,6 +38,12 @@ def cpu_flags() -> frozenset[str]:
     return frozenset()
 
 
+#: Flags every mope kernel builds with: no -ffast-math (NaN inputs must fail comparisons) and
+#: -ffp-contract=off (the compiler fuses no multiply-add on its own, so the same expression rounds
+#: the same way everywhere; a kernel uses FMA only where it says so).
+STRICT_CFLAGS = ("-O3", "-ffp-contract=off", "-fno-math-errno")
+
+
 def simd_cflags() -> list[str]:
     """``-mavx2 -mfma`` where this CPU has them, else nothing. No -march=native: a cached build must
     stay portable across the machines that share the cache (the flags are part of the cache key)."""

@@ -45,7 +45,7 @@ def _kernel_cflags() -> list[str]:
     # -ffp-contract=off: the compiler fuses no multiply-add on its own, so every float32 operation
     # rounds like the torch path's separate ops (the kernel uses FMA explicitly only where ATen's
     # grid_sample does); no -ffast-math (NaN depth must fail the validity tests).
-    return ["-O3", "-ffp-contract=off", "-fno-math-errno"] + _native.simd_cflags()
+    return [*_native.STRICT_CFLAGS, *_native.simd_cflags()]
 
 
 def load_kernel():

@@ -24,7 +24,7 @@ def _cflags() -> list[str]:
     # No -ffast-math (it breaks NaN handling and the exact skip/stop comparisons).
     # -ffp-contract=off: forward and backward must take identical skip/stop decisions, so the
     # same expression must round the same way in vectorised and scalar loop tails.
-    return ["-O3", "-ffp-contract=off", "-fno-math-errno"] + _native.simd_cflags()
+    return [*_native.STRICT_CFLAGS, *_native.simd_cflags()]
 
 
 def _compiler() -> str | None:
