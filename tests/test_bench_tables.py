@@ -177,7 +177,7 @@ def test_suite_shape_and_sharing(tmp_path):
     # ablation + sweep on stop_and_go and linger, 2 seeds; "full" and tau 0.3 share the mope run
     assert "abl-full" not in by and "tau0.3" not in by
     for m in ("abl-temporal_fusion", "abl-tf_semantic", "abl-tf_gating", "abl-tf_decay",
-              "tau0.1", "tau0.5", "tau0.7", "tau0.9"):
+              "abl-no_memory", "tau0.1", "tau0.5", "tau0.7", "tau0.9"):
         assert sorted((r.sequence.name, r.seed) for r in by[m]) == \
             [("linger", 0), ("linger", 1), ("stop_and_go", 0), ("stop_and_go", 1)]
     assert len({r.out_dir for r in suite.runs}) == len(suite.runs)

@@ -188,18 +188,23 @@ def test_config_roundtrip_file_and_presets(tmp_path):
     f.write_text(json.dumps({"bogus": 1}))
     with pytest.raises(ValueError, match="c.json.*bogus"):
         load_config(f)
-    assert [ablation_preset(r).temporal_fusion for r in ABLATION_ROWS] == [True] * 5
+    assert [ablation_preset(r).temporal_fusion for r in ABLATION_ROWS] == [True] * 5 + [False]
     full = ablation_preset("full")
     assert full.semantic_prior and full.insertion_gating and full.opacity_decay
     assert not any([ablation_preset("temporal_fusion").semantic_prior,
                     ablation_preset("tf_semantic").insertion_gating,
                     ablation_preset("tf_gating").opacity_decay,
                     ablation_preset("tf_decay").insertion_gating])
-    # memoryless = the same system with p_t = m_t
-    r = resolve(SlamConfig(method="memoryless"))
+    # memoryless = the WildGS-SLAM-like baseline: p_t = m_t and none of MoPe's components,
+    # whatever the ablation switches say
+    r = resolve(SlamConfig(method="memoryless", ablation=full))
     assert r.permanence.memoryless and not r.ablation.temporal_fusion
-    assert r.ablation.insertion_gating and r.ablation.opacity_decay
+    assert not (r.ablation.semantic_prior or r.ablation.insertion_gating or r.ablation.opacity_decay)
     assert not resolve(SlamConfig()).permanence.memoryless
+    # no_memory: the full system with only the memory off
+    r = resolve(SlamConfig(ablation=ablation_preset("no_memory")))
+    assert r.permanence.memoryless and r.ablation.semantic_prior and r.ablation.insertion_gating \
+        and r.ablation.opacity_decay
 
 
 # ------------------------------------------------------------------ Gaussian map

@@ -67,7 +67,7 @@ def test_run_static_writes_everything(static_seq, tmp_path):
 
 def test_run_dynamic_both_methods_ghost_metrics(dynamic_seq, tmp_path):
     """stop_and_go has masks and clean backgrounds: ghost and background metrics are computed;
-    the memoryless run is the same system with p_t = m_t (its posterior is its measurement)."""
+    the memoryless run is the WildGS-SLAM-like baseline (p_t = m_t, no gate)."""
     out = {}
     for method in ("mope", "memoryless"):
         cfg = apply_overrides(SlamConfig(method=method),
@@ -77,7 +77,7 @@ def test_run_dynamic_both_methods_ghost_metrics(dynamic_seq, tmp_path):
         assert m["bg_psnr_db"] is not None and m["ghost_psnr_db"] is not None, m
         assert m["ghost_pixels"] > 0
     c = json.loads((tmp_path / "memoryless" / "config.json").read_text())
-    assert c["permanence"]["memoryless"] is True and c["ablation"]["insertion_gating"] is True
+    assert c["permanence"]["memoryless"] is True and c["ablation"]["insertion_gating"] is False
 
 
 def test_monocular_is_refused(tmp_path):

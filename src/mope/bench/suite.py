@@ -36,8 +36,10 @@ ABLATION_LABELS = {
     "tf_gating": "+ Insertion gating",
     "tf_decay": "+ Opacity decay",
     "full": "MoPe (full)",
+    "no_memory": "MoPe (full) without temporal fusion",
 }
-"""Table V rows, in the paper's order, keyed by mope.slam.ablation_preset names."""
+"""Table V rows, in the paper's order, keyed by mope.slam.ablation_preset names; the last row
+(not in the paper) switches only the memory off, to isolate Motion Permanence."""
 
 
 @dataclass(frozen=True)

@@ -4,10 +4,17 @@ Method presets (``SlamConfig.method``):
 
 * ``mope`` — the paper's full system: temporal fusion, semantic prior (when enabled), insertion
   gating and opacity decay, each switchable through ``ablation``;
-* ``memoryless`` — the WildGS-SLAM-like baseline of DESIGN.md section 1: *the same system with the
-  memory switched off*, i.e. temporal fusion off (p_t = m_t, ``PermanenceConfig.memoryless``) and
-  every other part (uncertainty weighting, semantic prior, insertion gate, opacity decay) exactly
-  as configured. This is a deliberate choice: the comparison then isolates Motion Permanence.
+* ``memoryless`` — the WildGS-SLAM-like baseline the paper compares against: the same tracker,
+  mapper and uncertainty model with p_t = m_t (``PermanenceConfig.memoryless``) and none of MoPe's
+  components: no semantic prior (WildGS-SLAM has none; m_t = d_unc), no insertion gate (every
+  valid-depth pixel may become a Gaussian, as in WildGS-SLAM) and no opacity decay. These are the
+  rows the paper's ablation adds on top of temporal fusion, and the gate is what keeps MoPe's map
+  smaller than the baseline's (the paper's runtime/memory claim). The uncertainty weights w_t
+  still act in tracking and mapping.
+
+To isolate the memory alone, switch only temporal fusion off on the full system
+(``ablation.temporal_fusion=false`` with method ``mope``, the ablation row ``no_memory``): p_t =
+m_t while the semantic prior, gate and decay stay as configured.
 
 ``resolve(cfg)`` turns the method and the ablation switches into the settings the parts read
 (e.g. ``permanence.memoryless``); the system always runs a resolved config.
@@ -49,18 +56,20 @@ class AblationConfig:
     """Gaussian-level post-cleanup alpha_i <- max(rho alpha_i, alpha_min) on candidates."""
 
 
-ABLATION_ROWS = ("temporal_fusion", "tf_semantic", "tf_gating", "tf_decay", "full")
+ABLATION_ROWS = ("temporal_fusion", "tf_semantic", "tf_gating", "tf_decay", "full", "no_memory")
 
 
 def ablation_preset(name: str) -> AblationConfig:
     """The five rows of the paper's ablation table: temporal fusion only; TF + semantic prior;
-    TF + insertion gating; TF + opacity decay; full."""
+    TF + insertion gating; TF + opacity decay; full. Plus ``no_memory``: the full system with
+    temporal fusion off (p_t = m_t), which isolates Motion Permanence itself."""
     rows = {
         "temporal_fusion": AblationConfig(True, False, False, False),
         "tf_semantic": AblationConfig(True, True, False, False),
         "tf_gating": AblationConfig(True, False, True, False),
         "tf_decay": AblationConfig(True, False, False, True),
         "full": AblationConfig(True, True, True, True),
+        "no_memory": AblationConfig(False, True, True, True),
     }
     if name not in rows:
         raise ValueError(f"unknown ablation row {name!r}; valid: {list(rows)}")
@@ -256,12 +265,16 @@ class SlamConfig:
 def resolve(cfg: SlamConfig) -> SlamConfig:
     """A copy with the method preset and ablation switches applied to the parts' configs.
 
-    memoryless <=> method == "memoryless" or ablation.temporal_fusion is False."""
+    p_t = m_t <=> method == "memoryless" or ablation.temporal_fusion is False. The memoryless
+    method (the WildGS-SLAM-like baseline) also switches every other MoPe component off, whatever
+    ``ablation`` says; ``ablation.temporal_fusion=false`` on method mope switches off the memory
+    alone."""
     out = copy.deepcopy(cfg)
-    memoryless = cfg.method == "memoryless" or not cfg.ablation.temporal_fusion
+    if cfg.method == "memoryless":
+        out.ablation = AblationConfig(temporal_fusion=False, semantic_prior=False,
+                                      insertion_gating=False, opacity_decay=False)
+    memoryless = not out.ablation.temporal_fusion
     out.permanence = dataclasses.replace(out.permanence, memoryless=memoryless)
-    if memoryless:
-        out.ablation = dataclasses.replace(out.ablation, temporal_fusion=False)
     return out
 
 
