@@ -160,6 +160,27 @@ class System:
         self.lost_frames = 0
         self.totals = {k: 0.0 for k in STAGES}
         self._sync = self.device.type == "cuda"
+        self._warm_up_kernels()
+
+    def _warm_up_kernels(self) -> None:
+        """Build or load the C++ CPU kernels now, so a first build (~30 s each, then cached on
+        disk) is not timed as a stage of frame 0. Where no compiler exists the parts fall back
+        (the warp to its torch path, with a warning) or fail with their own clear error later."""
+        if self.device.type != "cpu":
+            return
+        from mope.permanence import warp as _warp
+        from mope.render import _cpu as _raster
+
+        if self.backend in ("auto", "cpu"):
+            try:
+                _raster.load_extension()
+            except RuntimeError:
+                pass  # rasterize() raises the same error with its own message at first use
+        if not self.cfg.permanence.memoryless and self.cfg.permanence.warp_backend in ("auto", "cpu"):
+            try:
+                _warp.load_kernel()
+            except RuntimeError:
+                pass  # "auto" falls back to the torch path; "cpu" raises at first use
 
     # ------------------------------------------------------------------ per frame
     def _read(self, frame: Frame) -> tuple[Tensor, Tensor]:
