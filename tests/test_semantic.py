@@ -129,3 +129,60 @@ def test_mediapipe_on_walking_halfsphere(mediapipe_prior):
         assert 0.05 < pm.mean() < 0.4, f.name
         assert ys.mean() / h > 0.55, f.name
         assert pm[: h // 4].sum() < 0.05 * pm.sum(), f.name
+
+
+def test_regions_holding_keeps_only_regions_with_a_point():
+    from mope.uncertainty.semantic import _regions_holding
+
+    m = np.zeros((6, 10), bool)
+    m[1:3, 1:3] = True      # region A (holds a point)
+    m[4:6, 6:9] = True      # region B (no point)
+    m[0, 8] = True          # region C, touches nothing (point outside the mask next to it)
+    pts = np.array([[2.5, 1.2], [7.0, 0.9], [-3.0, 2.0], [40.0, 1.0]], np.float32)  # x, y
+    keep = _regions_holding(m, pts)
+    want = np.zeros((6, 10), np.float32)
+    want[1:3, 1:3] = 1
+    assert keep.dtype == np.float32 and np.array_equal(keep, want)
+    # diagonal neighbours belong to one region (8-connectivity)
+    m2 = np.eye(5, dtype=bool)
+    assert _regions_holding(m2, np.array([[0.0, 0.0]])).sum() == 5
+
+
+@pytest.fixture(scope="module")
+def synth_people(tmp_path_factory):
+    """A synthetic stop_and_go sequence: frames without a person, then a person walking in."""
+    from mope.synth import SynthConfig, generate
+
+    out = tmp_path_factory.mktemp("sem_synth")
+    generate(SynthConfig(out=out, scenario="stop_and_go", frames=30, width=160, height=120, seed=0,
+                         progress=False))
+    rgb = [iio.imread(f)[..., :3] for f in sorted((out / "rgb").glob("*.png"))]
+    gt = [iio.imread(f) > 0 for f in sorted((out / "mask").glob("*.png"))]
+    return rgb, gt
+
+
+def test_person_check_removes_the_selfie_models_false_positives(synth_people):
+    """The selfie model marks furniture when no one is in view (measured on this sequence:
+    ~10 % of the image, the sofa); with the pose check those frames give q = 0, while frames with a
+    person keep the selfie mask unchanged where the pose detector confirms someone."""
+    rgb, gt = synth_people
+    empty = [i for i, g in enumerate(gt) if g.mean() == 0]
+    people = [i for i, g in enumerate(gt) if g.mean() > 0.01]
+    assert len(empty) >= 3 and len(people) >= 10
+    off = MediaPipePersonPrior(0, person_check="off")
+    chk = MediaPipePersonPrior(0, person_check="frame")
+    q_off = [off.person_probability(im) for im in rgb]
+    q_chk = [chk.person_probability(im) for im in rgb]
+    assert np.mean([(q_off[i] > 0.5).mean() for i in empty]) > 0.02  # the problem is real
+    assert all(q_chk[i].max() == 0 for i in empty)
+    confirmed = [i for i in people if q_chk[i].max() > 0]
+    assert len(confirmed) >= 0.7 * len(people)
+    for i in confirmed:
+        assert np.array_equal(q_chk[i], q_off[i])
+    recall = np.mean([((q_chk[i] > 0.5) & gt[i]).sum() / gt[i].sum() for i in people])
+    assert recall > 0.6
+    off.close(), chk.close()
+    with pytest.raises(ValueError, match="person_check"):
+        MediaPipePersonPrior(0, person_check="maybe")
+    with pytest.raises(ValueError, match="person_check"):
+        SemanticConfig(person_check="maybe")

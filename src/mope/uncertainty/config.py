@@ -13,6 +13,7 @@ from dataclasses import asdict, dataclass, fields
 
 EXTRACTORS = ("efficientnet", "dinov2", "handcrafted")
 SEMANTIC_KINDS = ("none", "mediapipe", "folder")
+PERSON_CHECKS = ("off", "frame", "components")
 
 
 @dataclass
@@ -144,6 +145,17 @@ class SemanticConfig:
     mediapipe_model: int = 0
     """MediaPipe selfie-segmentation model: 0 = general (256x256, covers people at a distance
     better: IoU 0.77 vs 0.63 on TUM walking_xyz), 1 = landscape (144x256)."""
+    person_check: str = "frame"
+    """Confirm the selfie mask with MediaPipe's pose detector (BlazePose, also in the wheel, ~20 ms
+    per frame). The selfie model always segments *some* foreground: on frames without a person it
+    marks salient objects (on our synthetic scenes the sofa and table, 8-10 % of the image, q up
+    to 1.0), and under Motion Permanence a false positive that recurs every frame saturates to
+    p = 1 and keeps that furniture out of the map. "frame": q = 0 on frames where the pose
+    detector finds no person (measured on the synthetic suite: 0 of 44 person-free frames
+    detected, 121 of 136 frames with a person; TUM walking_xyz unchanged); "components": also
+    drop every connected region of q > sem_threshold that holds no pose landmark (false positives
+    on frames with people fall 3x, but BlazePose finds one person only, so a second person is
+    dropped: TUM IoU 0.77 -> 0.30); "off": the selfie mask as is."""
     sem_threshold: float = 0.35
     """d_sem threshold on q: q > sem_threshold gives d_sem = sem_floor + (1 - sem_floor)
     (q - sem_threshold) / (1 - sem_threshold), else 0 (DESIGN.md section 3)."""
@@ -157,3 +169,6 @@ class SemanticConfig:
             raise ValueError(f"SemanticConfig.kind must be one of {SEMANTIC_KINDS}, got {self.kind!r}")
         if not 0 <= self.sem_threshold < 1:
             raise ValueError(f"SemanticConfig.sem_threshold must be in [0, 1), got {self.sem_threshold!r}")
+        if self.person_check not in PERSON_CHECKS:
+            raise ValueError(f"SemanticConfig.person_check must be one of {PERSON_CHECKS}, "
+                             f"got {self.person_check!r}")
