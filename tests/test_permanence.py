@@ -201,6 +201,16 @@ def test_confidence_weight_and_measurement():
     assert float(m[0]) == pytest.approx(0.9) and torch.allclose(m[1:], 1 - w[1:])
     with pytest.raises(ValueError, match="d_sem"):
         measurement(beta, torch.zeros(3))
+    # without support (the map does not render there) d_unc counts as 0; d_sem still counts and
+    # the tracking confidence w is unchanged
+    support = torch.tensor([True, True, False, False, True, False])
+    d_sem = torch.tensor([0.0, 0.0, 0.8, 0.0, 0.0, 0.0])
+    m, w3 = measurement(beta, d_sem, 0.05, support)
+    assert torch.equal(w3, w)
+    assert torch.allclose(m, torch.tensor([1 - float(w[0]), 1 - float(w[1]), 0.8, 0.0,
+                                           1 - float(w[4]), 0.0]))
+    with pytest.raises(ValueError, match="support"):
+        measurement(beta, None, 0.05, torch.ones(2, dtype=torch.bool))
 
 
 def test_semantic_evidence():

@@ -60,6 +60,10 @@ class PermanenceConfig:
     """Floor of (1 - p_t) in beta~ = beta / sqrt(max(1 - p_t, floor)): bounds beta~ at 100 beta."""
 
     # --- insertion gate (s_t, M_t^keep, fail-closed skip) ------------------------------------------
+    unc_support_alpha: float = 0.9
+    """The uncertainty evidence d_unc enters m_t only where the map, rendered at the predicted
+    pose, has opacity above this (where the uncertainty model is trained: its alpha_threshold);
+    0 = everywhere (the paper's form). See ``measurement``."""
     tau_ins: float = 0.30
     """tau_ins: keep a pixel for insertion when s_t = max(p_t, eta M_sem) < tau_ins (reference
     profile 0.30; the paper's sensitivity table uses 0.5)."""
@@ -122,6 +126,7 @@ class PermanenceConfig:
         check("warp_backend", self.warp_backend in WARP_BACKENDS, f"one of {WARP_BACKENDS}")
         check("mapping_min_static", 0.0 < self.mapping_min_static <= 1.0, "in (0, 1]")
         check("tau_ins", 0.0 < self.tau_ins <= 1.0, "in (0, 1]")
+        check("unc_support_alpha", 0.0 <= self.unc_support_alpha < 1.0, "in [0, 1)")
         check("eta", 0.0 <= self.eta <= 1.0, "in [0, 1]")
         check("insertion_dilation", isinstance(self.insertion_dilation, int)
               and self.insertion_dilation >= 0, "an int >= 0")

@@ -54,10 +54,18 @@ def semantic_evidence(q: Tensor, sem_floor: float = _DEFAULT.sem_floor,
 
 
 def measurement(beta: Tensor, d_sem: Tensor | None = None,
-                w_min: float = _DEFAULT.w_min) -> tuple[Tensor, Tensor]:
-    """m_t = max(d_unc, d_sem) with d_unc = 1 - w_t. beta (...), d_sem (...) or None -> (m, w)."""
+                w_min: float = _DEFAULT.w_min, support: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """m_t = max(d_unc, d_sem) with d_unc = 1 - w_t. beta (...), d_sem (...) or None -> (m, w).
+
+    ``support`` (...) bool, optional: where it is False d_unc counts as 0 in m_t (w_t, the
+    tracking confidence, is unchanged). The system passes "the map renders opaque here": the
+    uncertainty model is trained only there, so elsewhere beta_t is an extrapolation, and letting
+    the memory accumulate it would keep a never-mapped static region gated out for good."""
     w = confidence_weight(beta, w_min)
     m = 1.0 - w
+    if support is not None:
+        _same_shape("beta", beta, "support", support)
+        m = torch.where(support, m, torch.zeros_like(m))
     if d_sem is not None:
         _same_shape("beta", beta, "d_sem", d_sem)
         m = torch.maximum(m, d_sem.to(m.dtype))

@@ -223,7 +223,9 @@ class System:
             beta = self.uncertainty.predict(feats, (self.H, self.W))
             d_sem, m_sem = self._semantic(rgb, frame)
             tm.lap("uncertainty")
-            m, w = measurement(beta, d_sem, cfg.permanence.w_min)                     # 3 m_t
+            support = (render.alpha > cfg.permanence.unc_support_alpha
+                       if cfg.permanence.unc_support_alpha > 0 and not first else None)
+            m, w = measurement(beta, d_sem, cfg.permanence.w_min, support)            # 3 m_t
             p_pred = self.posterior.fuse(m, depth, pose_pred)                        # 4 warp+fuse
             weight = tracking_weight(p_pred, w)                                      # 5 weights
             tm.lap("filter")
