@@ -186,3 +186,15 @@ def test_person_check_removes_the_selfie_models_false_positives(synth_people):
         MediaPipePersonPrior(0, person_check="maybe")
     with pytest.raises(ValueError, match="person_check"):
         SemanticConfig(person_check="maybe")
+
+
+def test_an_unclosed_mediapipe_prior_does_not_hang_the_interpreter_at_exit():
+    """Regression: a finaliser that closed the pose graph at exit deadlocked the process."""
+    import subprocess
+
+    code = ("import numpy as np\n"
+            "from mope.uncertainty.semantic import MediaPipePersonPrior\n"
+            "p = MediaPipePersonPrior(0, person_check='frame')\n"
+            "print(p.person_probability(np.zeros((60, 80, 3), np.uint8)).max())\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and r.stdout.strip() == "0.0", r.stderr[-2000:]

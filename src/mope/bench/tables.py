@@ -394,7 +394,7 @@ def _pair_table(tid: str, title: str, layout: dict, records: dict, metrics: list
             cells += [ref, new]
         rows.append((label, cells))
     notes = [SEED_NOTE.format(n=len(seeds)), _noise_note(),
-             "Baseline: the memoryless system (same system, p_t = m_t)."] + notes_extra
+             "Baseline: the memoryless system (WildGS-SLAM-like: p_t = m_t, no semantic prior, no insertion gate, no opacity decay)."] + notes_extra
     return Table(tid, title, columns, rows, notes, group_header="Sequence")
 
 

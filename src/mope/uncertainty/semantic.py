@@ -126,16 +126,12 @@ class MediaPipePersonPrior(SemanticPrior):
         return q
 
     def close(self) -> None:
-        for attr in ("_seg", "_pose"):
+        # Explicit only, no __del__: closing the pose graph from a finaliser at interpreter exit
+        # deadlocks (measured: the process never exits); unclosed graphs exit cleanly.
+        for attr in ("_pose", "_seg"):
             if getattr(self, attr, None) is not None:
                 getattr(self, attr).close()
                 setattr(self, attr, None)
-
-    def __del__(self) -> None:
-        try:
-            self.close()
-        except Exception:
-            pass
 
 
 def _regions_holding(mask: np.ndarray, pts: np.ndarray) -> np.ndarray:
