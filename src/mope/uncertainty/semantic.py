@@ -111,16 +111,16 @@ class MediaPipePersonPrior(SemanticPrior):
 
     def person_probability(self, rgb, frame_index=None, name=None) -> np.ndarray:
         img = _to_uint8_rgb(rgb)
+        pts = None
+        if self._pose is not None:
+            pts = self.person_landmarks(img)
+            if pts is None:  # no one in view: the segmentation is not even run
+                return np.zeros(img.shape[:2], np.float32)
         res = self._seg.process(img)
         q = res.segmentation_mask
         if q is None:
             return np.zeros(img.shape[:2], np.float32)
         q = np.clip(np.asarray(q, np.float32), 0.0, 1.0)
-        if self._pose is None:
-            return q
-        pts = self.person_landmarks(img)
-        if pts is None:
-            return np.zeros_like(q)
         if self.person_check == "components":
             q = q * _regions_holding(q > self.region_threshold, pts)
         return q
