@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from mope.slam.api import run_slam
 from mope.slam.config import SlamConfig, apply_overrides
@@ -145,3 +146,27 @@ def test_uncertainty_model_trains_on_every_tracked_frame(static_seq):
         tracked_non_kf = [d for kf, lost, d in seen[1:] if not kf and not lost]
         assert tracked_non_kf, seen
         assert all(d == steps for d in tracked_non_kf), seen
+
+
+@pytest.mark.parametrize("support_alpha", [0.9, 0.0])
+def test_uncertainty_evidence_counts_only_where_the_map_renders(static_seq, support_alpha):
+    """m_t = d_unc only where the map rendered at the predicted pose is opaque
+    (permanence.unc_support_alpha); 0 restores the paper's form. Read off the memoryless system,
+    whose posterior is its measurement, with the uncertainty model pinned at beta = 3
+    (d_unc = 1 - 0.5 / 9 everywhere)."""
+    from mope.slam.api import open_for_slam
+    from mope.slam.system import System
+
+    cfg = apply_overrides(SlamConfig(method="memoryless"),
+                          {**FAST, "permanence.unc_support_alpha": support_alpha})
+    seq = open_for_slam(static_seq, cfg)
+    system = System(cfg, seq.intrinsics)
+    system.process(seq[0])
+    system.uncertainty.predict = lambda feats, hw: torch.full(hw, 3.0)
+    unmapped = system.render(system.motion.predict().numpy()).alpha <= 0.9
+    p = system.process(seq[1]).p
+    assert 0 < int(unmapped.sum()) < unmapped.numel() // 2
+    d_unc = 1 - 0.5 / 9
+    assert torch.allclose(p[~unmapped], torch.tensor(d_unc), atol=1e-6)
+    want = 0.0 if support_alpha > 0 else d_unc
+    assert torch.allclose(p[unmapped], torch.tensor(want), atol=1e-6)
