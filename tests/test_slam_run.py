@@ -170,3 +170,30 @@ def test_uncertainty_evidence_counts_only_where_the_map_renders(static_seq, supp
     assert torch.allclose(p[~unmapped], torch.tensor(d_unc), atol=1e-6)
     want = 0.0 if support_alpha > 0 else d_unc
     assert torch.allclose(p[unmapped], torch.tensor(want), atol=1e-6)
+
+
+def test_semantic_every_runs_the_person_prior_on_every_kth_frame(static_seq):
+    from mope.slam.api import open_for_slam
+    from mope.slam.system import System
+    from mope.uncertainty import SemanticConfig
+
+    class Counting:
+        def __init__(self):
+            self.frames = []
+
+        def person_probability(self, rgb, frame_index=None, name=None):
+            self.frames.append(frame_index)
+            return np.zeros(rgb.shape[:2], np.float32)
+
+        def close(self):
+            pass
+
+    cfg = apply_overrides(SlamConfig(), {**FAST, "semantic.every": 3})
+    seq = open_for_slam(static_seq, cfg)
+    system = System(cfg, seq.intrinsics)
+    system.semantic = Counting()
+    for i in range(7):
+        system.process(seq[i])
+    assert system.semantic.frames == [seq[0].index, seq[3].index, seq[6].index]
+    with pytest.raises(ValueError, match="every"):
+        SemanticConfig(every=0)

@@ -197,7 +197,7 @@ class System:
 
     def _semantic(self, rgb: Tensor, frame: Frame) -> tuple[Tensor | None, Tensor | None]:
         """(d_sem, M_sem) from the person prior, or (None, None) when it is off."""
-        if self.semantic is None:
+        if self.semantic is None or self.frames % self.cfg.semantic.every != 0:
             return None, None
         from mope.uncertainty import person_mask
 

@@ -156,6 +156,10 @@ class SemanticConfig:
     drop every connected region of q > sem_threshold that holds no pose landmark (false positives
     on frames with people fall 3x, but BlazePose finds one person only, so a second person is
     dropped: TUM IoU 0.77 -> 0.30); "off": the selfie mask as is."""
+    every: int = 1
+    """Run the person prior on every this-th frame only (1 = every frame). Between runs the frame
+    has no semantic evidence (no d_sem, no M_sem at insertion); with Motion Permanence the
+    posterior carries the last evidence forward, which is what makes a lower rate affordable."""
     sem_threshold: float = 0.35
     """d_sem threshold on q: q > sem_threshold gives d_sem = sem_floor + (1 - sem_floor)
     (q - sem_threshold) / (1 - sem_threshold), else 0 (DESIGN.md section 3)."""
@@ -169,6 +173,8 @@ class SemanticConfig:
             raise ValueError(f"SemanticConfig.kind must be one of {SEMANTIC_KINDS}, got {self.kind!r}")
         if not 0 <= self.sem_threshold < 1:
             raise ValueError(f"SemanticConfig.sem_threshold must be in [0, 1), got {self.sem_threshold!r}")
+        if not (isinstance(self.every, int) and self.every >= 1):
+            raise ValueError(f"SemanticConfig.every must be an integer >= 1, got {self.every!r}")
         if self.person_check not in PERSON_CHECKS:
             raise ValueError(f"SemanticConfig.person_check must be one of {PERSON_CHECKS}, "
                              f"got {self.person_check!r}")
