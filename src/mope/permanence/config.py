@@ -20,6 +20,10 @@ class PermanenceConfig:
     (1 - sem_floor) (q - sem_threshold) / (1 - sem_threshold), else 0."""
     sem_threshold: float = 0.35
     """d_sem threshold on the person probability q (see ``sem_floor``)."""
+    unc_support_alpha: float = 0.9
+    """The uncertainty evidence d_unc enters m_t only where the map, rendered at the predicted
+    pose, has opacity above this (where the uncertainty model is trained: its alpha_threshold);
+    0 = everywhere (the paper's form). See ``measurement``."""
 
     # --- fusion (paper eqs. L_t, p_t; DESIGN.md section 3) ---------------------------------------
     fusion: str = "reference"
@@ -60,10 +64,6 @@ class PermanenceConfig:
     """Floor of (1 - p_t) in beta~ = beta / sqrt(max(1 - p_t, floor)): bounds beta~ at 100 beta."""
 
     # --- insertion gate (s_t, M_t^keep, fail-closed skip) ------------------------------------------
-    unc_support_alpha: float = 0.9
-    """The uncertainty evidence d_unc enters m_t only where the map, rendered at the predicted
-    pose, has opacity above this (where the uncertainty model is trained: its alpha_threshold);
-    0 = everywhere (the paper's form). See ``measurement``."""
     tau_ins: float = 0.30
     """tau_ins: keep a pixel for insertion when s_t = max(p_t, eta M_sem) < tau_ins (reference
     profile 0.30; the paper's sensitivity table uses 0.5)."""

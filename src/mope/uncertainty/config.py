@@ -16,6 +16,12 @@ SEMANTIC_KINDS = ("none", "mediapipe", "folder")
 PERSON_CHECKS = ("off", "frame", "components")
 
 
+def check_person_check(value: str) -> None:
+    """ValueError naming the field unless ``value`` is one of PERSON_CHECKS."""
+    if value not in PERSON_CHECKS:
+        raise ValueError(f"SemanticConfig.person_check must be one of {PERSON_CHECKS}, got {value!r}")
+
+
 @dataclass
 class UncertaintyConfig:
     # --- features -------------------------------------------------------------------------------
@@ -146,8 +152,8 @@ class SemanticConfig:
     """MediaPipe selfie-segmentation model: 0 = general (256x256, covers people at a distance
     better: IoU 0.77 vs 0.63 on TUM walking_xyz), 1 = landscape (144x256)."""
     person_check: str = "frame"
-    """Confirm the selfie mask with MediaPipe's pose detector (BlazePose, also in the wheel, ~20 ms
-    per frame). The selfie model always segments *some* foreground: on frames without a person it
+    """Confirm the selfie mask with MediaPipe's pose detector (BlazePose, also in the wheel; 12 ms
+    per frame without people, 24 ms with, against 6 ms for the selfie model alone). The selfie model always segments *some* foreground: on frames without a person it
     marks salient objects (on our synthetic scenes the sofa and table, 8-10 % of the image, q up
     to 1.0), and under Motion Permanence a false positive that recurs every frame saturates to
     p = 1 and keeps that furniture out of the map. "frame": q = 0 on frames where the pose
@@ -175,6 +181,4 @@ class SemanticConfig:
             raise ValueError(f"SemanticConfig.sem_threshold must be in [0, 1), got {self.sem_threshold!r}")
         if not (isinstance(self.every, int) and self.every >= 1):
             raise ValueError(f"SemanticConfig.every must be an integer >= 1, got {self.every!r}")
-        if self.person_check not in PERSON_CHECKS:
-            raise ValueError(f"SemanticConfig.person_check must be one of {PERSON_CHECKS}, "
-                             f"got {self.person_check!r}")
+        check_person_check(self.person_check)
