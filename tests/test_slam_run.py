@@ -157,8 +157,10 @@ def test_uncertainty_evidence_counts_only_where_the_map_renders(static_seq, supp
     from mope.slam.api import open_for_slam
     from mope.slam.system import System
 
+    # full-resolution tracking: the system's support mask is then the full-resolution render's
     cfg = apply_overrides(SlamConfig(method="memoryless"),
-                          {**FAST, "permanence.unc_support_alpha": support_alpha})
+                          {**FAST, "permanence.unc_support_alpha": support_alpha,
+                           "tracking.resolution_scale": 1.0})
     seq = open_for_slam(static_seq, cfg)
     system = System(cfg, seq.intrinsics)
     system.process(seq[0])
@@ -197,3 +199,42 @@ def test_semantic_every_runs_the_person_prior_on_every_kth_frame(static_seq):
     assert system.semantic.frames == [seq[0].index, seq[3].index, seq[6].index]
     with pytest.raises(ValueError, match="every"):
         SemanticConfig(every=0)
+
+
+def test_frame_aligns_to_its_own_map_without_bias(tmp_path):
+    """Frame 0 tracked against the map built from it must come back at the identity. The
+    tracker works at the map's resolution by default (tracking.resolution_scale = None): at
+    320x240 with a half-resolution map, full-resolution tracking is pulled ~8 mm / 0.13 deg
+    along the translation/rotation ambiguity by the blurrier render, and that offset is what
+    frame-to-model tracking accumulates as drift."""
+    from mope.slam.api import open_for_slam
+    from mope.slam.gaussians import render_map
+    from mope.slam.system import System, _resize, _resize_depth
+
+    seq_dir = _synth(tmp_path / "seq", "static", 2, 320, 240)
+    cfg = apply_overrides(SlamConfig(), FAST)
+    seq = open_for_slam(seq_dir, cfg)
+    system = System(cfg, seq.intrinsics)
+    assert system.hw_track == system.hw_map == (120, 160)
+    system.process(seq[0])
+    rgb, depth = system._read(seq[0])
+    rgb, depth = _resize(rgb, system.hw_track), _resize_depth(depth, system.hw_track)
+    eye = torch.eye(4, dtype=torch.float64)
+    with torch.no_grad():
+        r = render_map(system.map, eye, system.K_track, 160, 120, "cpu")
+    res = system.tracker.track(rgb, depth, torch.ones_like(depth), r.color, r.depth, r.alpha,
+                               system.K_track, eye)
+    T = res.pose_c2w.numpy()
+    angle = np.degrees(np.arccos(np.clip((np.trace(T[:3, :3]) - 1) / 2, -1, 1)))
+    assert not res.lost
+    assert np.linalg.norm(T[:3, 3]) < 3e-3 and angle < 0.05, (T[:3, 3], angle)
+
+
+def test_resolution_scales_are_validated(static_seq):
+    from mope.slam.api import open_for_slam
+    from mope.slam.system import System
+
+    seq = open_for_slam(static_seq, SlamConfig())
+    for key in ("tracking.resolution_scale", "mapping.resolution_scale"):
+        with pytest.raises(ValueError, match=key.replace(".", r"\.")):
+            System(apply_overrides(SlamConfig(), {**FAST, key: 1.5}), seq.intrinsics)

@@ -80,6 +80,12 @@ def ablation_preset(name: str) -> AblationConfig:
 class TrackingConfig:
     """Frame-to-model dense alignment (weighted Gauss-Newton / LM on SE(3), coarse to fine)."""
 
+    resolution_scale: float | None = None
+    """Finest tracking resolution as a fraction of the input; None: the mapping resolution.
+    Track at the resolution the map is built at: a map built from half-resolution keyframes,
+    rendered at full resolution, is blurrier than the input, and that mismatch biases the
+    alignment along the translation/rotation ambiguity (frame 0 against its own map: 8 mm and
+    0.15 deg at 320x240 with full-resolution tracking, 1 mm and 0.02 deg at the map's)."""
     pyramid_levels: int = 3
     """Number of pyramid levels (each halves the resolution)."""
     min_level_width: int = 40

@@ -86,6 +86,12 @@ class ConstantVelocity:
         self._after_loss = False
 
 
+def _check_scale(s: float, name: str) -> float:
+    if not (0.0 < s <= 1.0):
+        raise ValueError(f"config: {name} must be in (0, 1], got {s}")
+    return s
+
+
 def _resize(x: Tensor, hw: tuple[int, int]) -> Tensor:
     """Area-resize (H,W) or (H,W,C) to hw."""
     if tuple(x.shape[:2]) == tuple(hw):
@@ -93,6 +99,14 @@ def _resize(x: Tensor, hw: tuple[int, int]) -> Tensor:
     t = x[None, None] if x.dim() == 2 else x.permute(2, 0, 1)[None]
     y = F.interpolate(t.float(), size=hw, mode="area")[0]
     return y[0] if x.dim() == 2 else y.permute(1, 2, 0)
+
+
+def _upsample(x: Tensor, hw: tuple[int, int]) -> Tensor:
+    """Bilinear resize of an (h,w) map to hw (identity when the size already matches)."""
+    if tuple(x.shape) == tuple(hw):
+        return x
+    return F.interpolate(x[None, None].float(), size=hw, mode="bilinear",
+                         align_corners=False)[0, 0]
 
 
 def _resize_depth(d: Tensor, hw: tuple[int, int]) -> Tensor:
@@ -137,12 +151,12 @@ class System:
         self.intr = intrinsics
         self.H, self.W = intrinsics.height, intrinsics.width
         self.K = torch.tensor(intrinsics.K, dtype=torch.float32, device=self.device)
-        s = cfg.mapping.resolution_scale
-        mi = intrinsics.scaled(s, s)
-        self.hw_map = (mi.height, mi.width)
-        # exact scale factors of the rounded mapping size (pixel-centre convention)
-        self.K_map = torch.tensor(intrinsics.scaled(mi.width / self.W, mi.height / self.H).K,
-                                  dtype=torch.float32, device=self.device)
+        s = _check_scale(cfg.mapping.resolution_scale, "mapping.resolution_scale")
+        self.hw_map, self.K_map = self._scaled_camera(s)
+        mi_width, mi_height = self.hw_map[1], self.hw_map[0]
+        st = s if cfg.tracking.resolution_scale is None else \
+            _check_scale(cfg.tracking.resolution_scale, "tracking.resolution_scale")
+        self.hw_track, self.K_track = self._scaled_camera(st)
         self.backend = cfg.render_backend
         self.map = GaussianMap(self.device)
         self.extractor = make_extractor(cfg.uncertainty, self.device)
@@ -154,13 +168,21 @@ class System:
         self.motion = ConstantVelocity()
         self.tracker = Tracker(cfg.tracking)
         self.keyframes = KeyframeManager(cfg.keyframes)
-        self.mapper = Mapper(self.map, self.uncertainty, self.K_map, mi.width, mi.height,
+        self.mapper = Mapper(self.map, self.uncertainty, self.K_map, mi_width, mi_height,
                              cfg.mapping, cfg.permanence, cfg.ablation, self.backend, cfg.seed)
         self.frames = 0
         self.lost_frames = 0
         self.totals = {k: 0.0 for k in STAGES}
         self._sync = self.device.type == "cuda"
         self._warm_up_kernels()
+
+    def _scaled_camera(self, s: float) -> tuple[tuple[int, int], Tensor]:
+        """(h, w) and K (3,3) of the input camera scaled by s (rounded size; the exact scale
+        factors of the rounded size, pixel-centre convention)."""
+        mi = self.intr.scaled(s, s)
+        K = torch.tensor(self.intr.scaled(mi.width / self.W, mi.height / self.H).K,
+                         dtype=torch.float32, device=self.device)
+        return (mi.height, mi.width), K
 
     def _warm_up_kernels(self) -> None:
         """Build or load the C++ CPU kernels now, so a first build (~30 s each, then cached on
@@ -217,13 +239,15 @@ class System:
             rgb, depth = self._read(frame)                                           # 1 read
             first = len(self.map) == 0
             pose_pred = self.motion.predict().to(self.device)                        # 2 predict
-            render = render_map(self.map, pose_pred, self.K, self.W, self.H, self.backend)
+            ht, wt = self.hw_track
+            render = render_map(self.map, pose_pred, self.K_track, wt, ht, self.backend)
+            rgb_t, depth_t = _resize(rgb, self.hw_track), _resize_depth(depth, self.hw_track)
             tm.lap("tracking")
             feats = self.extractor(rgb)                                               # 3 beta_t
             beta = self.uncertainty.predict(feats, (self.H, self.W))
             d_sem, m_sem = self._semantic(rgb, frame)
             tm.lap("uncertainty")
-            support = (render.alpha > cfg.permanence.unc_support_alpha
+            support = (_upsample(render.alpha, (self.H, self.W)) > cfg.permanence.unc_support_alpha
                        if cfg.permanence.unc_support_alpha > 0 and not first else None)
             m, w = measurement(beta, d_sem, cfg.permanence.w_min, support)            # 3 m_t
             p_pred = self.posterior.fuse(m, depth, pose_pred)                        # 4 warp+fuse
@@ -233,10 +257,11 @@ class System:
                 track = TrackResult(pose_pred.to(torch.float64), False, "first frame", 0.0, 1.0,
                                     (1.0, 0.0), 0)
             else:
-                track = self.tracker.track(rgb, depth, weight, render.color, render.depth,  # 5 track
-                                           render.alpha, self.K, pose_pred)
+                weight_t = _resize(weight, self.hw_track)
+                track = self.tracker.track(rgb_t, depth_t, weight_t, render.color,    # 5 track
+                                           render.depth, render.alpha, self.K_track, pose_pred)
                 if track.high_residual and self.motion.last is not None:
-                    track = self._retry_from_last_pose(rgb, depth, weight, track)
+                    track = self._retry_from_last_pose(rgb_t, depth_t, weight_t, track)
                 self.tracker.commit(track)
             pose = track.pose_c2w.to(self.device)
             tm.lap("tracking")
@@ -244,12 +269,13 @@ class System:
             self.posterior.commit()
             tm.lap("filter")
             # map overlap over the pixels that could be mapped (depth holes never fill)
-            valid = depth > 0
+            valid = depth_t > 0
             overlap = 0.0 if first or not bool(valid.any()) else \
                 float((render.alpha[valid] > 0.5).float().mean())
             is_kf, kf_reason = (False, "lost") if track.lost else \
                 self.keyframes.is_keyframe(frame.index, pose, overlap)              # 6 keyframe?
-        rgb_map, depth_map = _resize(rgb, self.hw_map), _resize_depth(depth, self.hw_map)
+        rgb_map, depth_map = (rgb_t, depth_t) if self.hw_map == self.hw_track else \
+            (_resize(rgb, self.hw_map), _resize_depth(depth, self.hw_map))
         if not first and not track.lost:                                  # train beta model
             self.mapper.train_uncertainty(feats, pose, rgb_map, depth_map)
         tm.lap("uncertainty")
@@ -276,10 +302,13 @@ class System:
                               first: TrackResult) -> TrackResult:
         """Divergence check by a second hypothesis: align again from the last pose (zero motion
         instead of constant velocity) and keep the lower residual. The weight stays the one
-        fused at the prediction (re-fusing costs more than it changes)."""
+        fused at the prediction (re-fusing costs more than it changes). All inputs at the
+        tracking resolution."""
         last = self.motion.last.to(self.device)
-        r = render_map(self.map, last, self.K, self.W, self.H, self.backend)
-        second = self.tracker.track(rgb, depth, weight, r.color, r.depth, r.alpha, self.K, last)
+        ht, wt = self.hw_track
+        r = render_map(self.map, last, self.K_track, wt, ht, self.backend)
+        second = self.tracker.track(rgb, depth, weight, r.color, r.depth, r.alpha, self.K_track,
+                                    last)
         if not second.lost and second.residual < first.residual:
             second.reason = f"retried from the last pose ({first.reason})"
             return second
