@@ -36,10 +36,12 @@ def main(argv=None) -> int:
     ap.add_argument("--json", type=Path, default=None, help="write all numbers here")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                     help="config overrides for both methods, e.g. mapping.iterations=10")
+    ap.add_argument("--warmup-frames", type=int, default=8,
+                    help="untimed run of each method on this many frames first (0: none)")
     ap.add_argument("--no-progress", action="store_true")
     a = ap.parse_args(argv)
 
-    from mope.slam.api import run_slam
+    from mope.slam.api import run_slam, warm_up
     from mope.slam.config import SlamConfig, apply_overrides
     from mope.synth import SynthConfig, generate
 
@@ -52,6 +54,10 @@ def main(argv=None) -> int:
             generate(SynthConfig(out=data, scenario=sc, frames=a.frames, width=a.width,
                                  height=a.height, seed=a.seed, overwrite=True,
                                  progress=not a.no_progress))
+        if a.warmup_frames > 0 and not results:  # the methods run one after the other here
+            warm_up(data, a.out / "_warmup",
+                    [apply_overrides(SlamConfig(method=m), overrides) for m in a.methods],
+                    a.warmup_frames)
         results[sc] = {}
         for method in a.methods:
             cfg = apply_overrides(SlamConfig(method=method), overrides)

@@ -238,3 +238,16 @@ def test_resolution_scales_are_validated(static_seq):
     for key in ("tracking.resolution_scale", "mapping.resolution_scale"):
         with pytest.raises(ValueError, match=key.replace(".", r"\.")):
             System(apply_overrides(SlamConfig(), {**FAST, key: 1.5}), seq.intrinsics)
+
+
+def test_warm_up_runs_each_config_on_the_first_frames(static_seq, tmp_path):
+    from mope.slam.api import warm_up
+
+    cfgs = [apply_overrides(SlamConfig(method=m), FAST) for m in ("mope", "memoryless")]
+    warm_up(static_seq, tmp_path / "w", cfgs, frames=3)
+    for i, method in enumerate(("mope", "memoryless")):
+        t = json.loads((tmp_path / "w" / str(i) / "timing.json").read_text())
+        c = json.loads((tmp_path / "w" / str(i) / "config.json").read_text())
+        assert t["frames"] == 3 and t["completed"] and c["method"] == method
+    warm_up(static_seq, tmp_path / "none", cfgs, frames=0)
+    assert not (tmp_path / "none").exists()

@@ -5,6 +5,7 @@ Used by ``mope run``, ``mope demo`` and the benchmark suite.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from pathlib import Path
 from typing import Callable
@@ -25,6 +26,19 @@ def open_for_slam(data: Path, cfg: SlamConfig):
     if cfg.depth_source == "prior" and cfg.depth_prior is None:
         kw["depth_source"] = "prior"
     return open_sequence(Path(data), **kw)
+
+
+def warm_up(data: Path, out: Path, cfgs: list[SlamConfig], frames: int = 8) -> None:
+    """Run each config once on the first ``frames`` frames of ``data``, untimed, into
+    ``out/<i>``. For timing several methods one after the other in one process: the first run
+    pays one-time costs (allocator growth, lazy imports, kernel caches in torch/kornia) that
+    the later ones do not. Measured at 320x240 (mope without a segmenter, run first, against
+    memoryless): 1.07x the baseline's ms/frame without the warm-up, 0.99x with it."""
+    if frames <= 0:
+        return
+    for i, cfg in enumerate(cfgs):
+        run_slam(data, Path(out) / str(i), dataclasses.replace(cfg, max_frames=frames),
+                 progress=False)
 
 
 def run_slam(data: Path, out: Path, cfg: SlamConfig, progress: bool = True,

@@ -113,6 +113,8 @@ class DemoArgs:
     """Generator seed."""
     scenario: str = "stop_and_go"
     """Synthetic scenario."""
+    warmup_frames: int = 4
+    """Untimed run of each method on this many frames before the timed runs."""
     progress: bool = True
     """Show progress bars."""
 
@@ -121,7 +123,7 @@ def demo_main(argv: list[str] | None = None) -> int:
     """``mope demo``: prints a side-by-side table of mope vs memoryless."""
     import tyro
 
-    from mope.slam.api import run_slam
+    from mope.slam.api import run_slam, warm_up
 
     argv = list(sys.argv[1:] if argv is None else argv)
     a = tyro.cli(DemoArgs, args=argv, prog="mope demo")
@@ -133,7 +135,11 @@ def demo_main(argv: list[str] | None = None) -> int:
         generate(SynthConfig(out=data, scenario=a.scenario, frames=a.frames, width=a.width,
                              height=a.height, seed=a.seed, overwrite=True, progress=a.progress))
     rows = {}
-    for method in ("mope", "memoryless"):
+    methods = ("mope", "memoryless")
+    # both run in this process, one after the other: a short untimed run of each first, so
+    # that the ms/frame column compares the methods and not who ran first
+    warm_up(data, a.out / "warmup", [SlamConfig(method=m) for m in methods], a.warmup_frames)
+    for method in methods:
         cfg = SlamConfig(method=method)
         res = run_slam(data, a.out / method, cfg, progress=a.progress)
         rows[method] = (res["metrics"], res["timing"])
