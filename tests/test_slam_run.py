@@ -148,25 +148,36 @@ def test_uncertainty_model_trains_on_every_tracked_frame(static_seq):
         assert all(d == steps for d in tracked_non_kf), seen
 
 
-@pytest.mark.parametrize("support_alpha", [0.9, 0.0])
-def test_uncertainty_evidence_counts_only_where_the_map_renders(static_seq, support_alpha):
+@pytest.mark.parametrize("support_alpha,track_scale", [(0.9, 1.0), (0.0, 1.0), (0.9, None)])
+def test_uncertainty_evidence_counts_only_where_the_map_renders(static_seq, support_alpha,
+                                                                track_scale):
     """m_t = d_unc only where the map rendered at the predicted pose is opaque
     (permanence.unc_support_alpha); 0 restores the paper's form. Read off the memoryless system,
     whose posterior is its measurement, with the uncertainty model pinned at beta = 3
-    (d_unc = 1 - 0.5 / 9 everywhere)."""
+    (d_unc = 1 - 0.5 / 9 everywhere). With full-resolution tracking the support is the
+    full-resolution render's alpha; by default (tracking at the map's resolution) it is the
+    map-resolution render's alpha, bilinearly upsampled."""
+    import torch.nn.functional as F
+
     from mope.slam.api import open_for_slam
     from mope.slam.system import System
 
-    # full-resolution tracking: the system's support mask is then the full-resolution render's
     cfg = apply_overrides(SlamConfig(method="memoryless"),
                           {**FAST, "permanence.unc_support_alpha": support_alpha,
-                           "tracking.resolution_scale": 1.0})
+                           "tracking.resolution_scale": track_scale})
     seq = open_for_slam(static_seq, cfg)
     system = System(cfg, seq.intrinsics)
     system.process(seq[0])
-    system.uncertainty.predict = lambda feats, hw: torch.full(hw, 3.0)
-    unmapped = system.render(system.motion.predict().numpy()).alpha <= 0.9
-    p = system.process(seq[1]).p
+    dev = system.device
+    system.uncertainty.predict = lambda feats, hw: torch.full(hw, 3.0, device=dev)
+    alpha = system.render(system.motion.predict().numpy(),
+                          full_resolution=track_scale == 1.0).alpha
+    if track_scale is None:
+        assert alpha.shape == system.hw_map and system.hw_track == system.hw_map
+        alpha = F.interpolate(alpha[None, None], size=(system.H, system.W), mode="bilinear",
+                              align_corners=False)[0, 0]
+    unmapped = (alpha <= 0.9).cpu()
+    p = system.process(seq[1]).p.cpu()
     assert 0 < int(unmapped.sum()) < unmapped.numel() // 2
     d_unc = 1 - 0.5 / 9
     assert torch.allclose(p[~unmapped], torch.tensor(d_unc), atol=1e-6)
@@ -219,12 +230,12 @@ def test_frame_aligns_to_its_own_map_without_bias(tmp_path):
     system.process(seq[0])
     rgb, depth = system._read(seq[0])
     rgb, depth = _resize(rgb, system.hw_track), _resize_depth(depth, system.hw_track)
-    eye = torch.eye(4, dtype=torch.float64)
+    eye = torch.eye(4, dtype=torch.float64, device=system.device)
     with torch.no_grad():
-        r = render_map(system.map, eye, system.K_track, 160, 120, "cpu")
+        r = render_map(system.map, eye, system.K_track, 160, 120, system.backend)
     res = system.tracker.track(rgb, depth, torch.ones_like(depth), r.color, r.depth, r.alpha,
                                system.K_track, eye)
-    T = res.pose_c2w.numpy()
+    T = res.pose_c2w.cpu().numpy()
     angle = np.degrees(np.arccos(np.clip((np.trace(T[:3, :3]) - 1) / 2, -1, 1)))
     assert not res.lost
     assert np.linalg.norm(T[:3, 3]) < 3e-3 and angle < 0.05, (T[:3, 3], angle)
@@ -236,8 +247,9 @@ def test_resolution_scales_are_validated(static_seq):
 
     seq = open_for_slam(static_seq, SlamConfig())
     for key in ("tracking.resolution_scale", "mapping.resolution_scale"):
-        with pytest.raises(ValueError, match=key.replace(".", r"\.")):
-            System(apply_overrides(SlamConfig(), {**FAST, key: 1.5}), seq.intrinsics)
+        for bad in (1.5, 0.0, 0.02):  # 0.02 of 160x120 is 3x2 pixels
+            with pytest.raises(ValueError, match=key.replace(".", r"\.")):
+                System(apply_overrides(SlamConfig(), {**FAST, key: bad}), seq.intrinsics)
 
 
 def test_warm_up_runs_each_config_on_the_first_frames(static_seq, tmp_path):

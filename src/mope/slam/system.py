@@ -86,10 +86,7 @@ class ConstantVelocity:
         self._after_loss = False
 
 
-def _check_scale(s: float, name: str) -> float:
-    if not (0.0 < s <= 1.0):
-        raise ValueError(f"config: {name} must be in (0, 1], got {s}")
-    return s
+MIN_SCALED_PX = 8  # smallest mapping / tracking image side: a dense alignment needs pixels
 
 
 def _resize(x: Tensor, hw: tuple[int, int]) -> Tensor:
@@ -151,12 +148,11 @@ class System:
         self.intr = intrinsics
         self.H, self.W = intrinsics.height, intrinsics.width
         self.K = torch.tensor(intrinsics.K, dtype=torch.float32, device=self.device)
-        s = _check_scale(cfg.mapping.resolution_scale, "mapping.resolution_scale")
-        self.hw_map, self.K_map = self._scaled_camera(s)
+        s = cfg.mapping.resolution_scale
+        self.hw_map, self.K_map = self._scaled_camera(s, "mapping.resolution_scale")
         mi_width, mi_height = self.hw_map[1], self.hw_map[0]
-        st = s if cfg.tracking.resolution_scale is None else \
-            _check_scale(cfg.tracking.resolution_scale, "tracking.resolution_scale")
-        self.hw_track, self.K_track = self._scaled_camera(st)
+        st = s if cfg.tracking.resolution_scale is None else cfg.tracking.resolution_scale
+        self.hw_track, self.K_track = self._scaled_camera(st, "tracking.resolution_scale")
         self.backend = cfg.render_backend
         self.map = GaussianMap(self.device)
         self.extractor = make_extractor(cfg.uncertainty, self.device)
@@ -176,9 +172,15 @@ class System:
         self._sync = self.device.type == "cuda"
         self._warm_up_kernels()
 
-    def _scaled_camera(self, s: float) -> tuple[tuple[int, int], Tensor]:
+    def _scaled_camera(self, s: float, name: str) -> tuple[tuple[int, int], Tensor]:
         """(h, w) and K (3,3) of the input camera scaled by s (rounded size; the exact scale
-        factors of the rounded size, pixel-centre convention)."""
+        factors of the rounded size, pixel-centre convention). ``name``: the config field, for
+        the error when s is out of (0, 1] or leaves fewer than MIN_SCALED_PX pixels a side."""
+        if not (0.0 < s <= 1.0):
+            raise ValueError(f"config: {name} must be in (0, 1], got {s}")
+        if min(self.W * s, self.H * s) < MIN_SCALED_PX:
+            raise ValueError(f"config: {name} = {s} scales the {self.W}x{self.H} input below "
+                             f"{MIN_SCALED_PX} pixels a side")
         mi = self.intr.scaled(s, s)
         K = torch.tensor(self.intr.scaled(mi.width / self.W, mi.height / self.H).K,
                          dtype=torch.float32, device=self.device)
