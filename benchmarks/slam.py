@@ -46,7 +46,6 @@ def main(argv=None) -> int:
     from mope.synth import SynthConfig, generate
 
     overrides = {k: _value(v) for k, v in (s.split("=", 1) for s in a.set)}
-    _warm_up()
     results: dict = {}
     for sc in a.scenarios:
         data = a.out / f"data_{sc}_{a.width}x{a.height}_{a.frames}_s{a.seed}"
@@ -68,17 +67,6 @@ def main(argv=None) -> int:
         a.json.parent.mkdir(parents=True, exist_ok=True)
         a.json.write_text(json.dumps(results, indent=2, default=str))
     return 0
-
-
-def _warm_up() -> None:
-    """Build/load the rasteriser once so that no run's timing includes the C++ build."""
-    import torch
-
-    from mope.render import rasterize
-
-    rasterize(torch.zeros(1, 3) + torch.tensor([0.0, 0.0, 2.0]), torch.tensor([[1.0, 0, 0, 0]]),
-              torch.full((1, 3), -3.0), torch.zeros(1), torch.ones(1, 3), torch.eye(4),
-              torch.tensor([[50.0, 0, 16], [0, 50.0, 12], [0, 0, 1]]), 32, 24)
 
 
 def _f(x, scale=1.0, nd=2):

@@ -150,7 +150,6 @@ class System:
         self.K = torch.tensor(intrinsics.K, dtype=torch.float32, device=self.device)
         s = cfg.mapping.resolution_scale
         self.hw_map, self.K_map = self._scaled_camera(s, "mapping.resolution_scale")
-        mi_width, mi_height = self.hw_map[1], self.hw_map[0]
         st = s if cfg.tracking.resolution_scale is None else cfg.tracking.resolution_scale
         self.hw_track, self.K_track = self._scaled_camera(st, "tracking.resolution_scale")
         self.backend = cfg.render_backend
@@ -164,7 +163,7 @@ class System:
         self.motion = ConstantVelocity()
         self.tracker = Tracker(cfg.tracking)
         self.keyframes = KeyframeManager(cfg.keyframes)
-        self.mapper = Mapper(self.map, self.uncertainty, self.K_map, mi_width, mi_height,
+        self.mapper = Mapper(self.map, self.uncertainty, self.K_map, self.hw_map[1], self.hw_map[0],
                              cfg.mapping, cfg.permanence, cfg.ablation, self.backend, cfg.seed)
         self.frames = 0
         self.lost_frames = 0

@@ -153,15 +153,16 @@ class SemanticConfig:
     better: IoU 0.77 vs 0.63 on TUM walking_xyz), 1 = landscape (144x256)."""
     person_check: str = "frame"
     """Confirm the selfie mask with MediaPipe's pose detector (BlazePose, also in the wheel; 12 ms
-    per frame without people, 24 ms with, against 6 ms for the selfie model alone). The selfie model always segments *some* foreground: on frames without a person it
-    marks salient objects (on our synthetic scenes the sofa and table, 8-10 % of the image, q up
-    to 1.0), and under Motion Permanence a false positive that recurs every frame saturates to
-    p = 1 and keeps that furniture out of the map. "frame": q = 0 on frames where the pose
-    detector finds no person (measured on the synthetic suite: 0 of 44 person-free frames
-    detected, 121 of 136 frames with a person; TUM walking_xyz unchanged); "components": also
-    drop every connected region of q > sem_threshold that holds no pose landmark (false positives
-    on frames with people fall 3x, but BlazePose finds one person only, so a second person is
-    dropped: TUM IoU 0.77 -> 0.30); "off": the selfie mask as is."""
+    per frame without people, 24 ms with, against 6 ms for the selfie model alone). The selfie
+    model always segments *some* foreground: on frames without a person it marks salient objects
+    (on our synthetic scenes the sofa and table, 8-10 % of the image, q up to 1.0), and under
+    Motion Permanence a false positive that recurs every frame saturates to p = 1 and keeps that
+    furniture out of the map. "frame": q = 0 on frames where the pose detector finds no person
+    (measured on the synthetic suite: 0 of 44 person-free frames detected, 121 of 136 frames
+    with a person; TUM walking_xyz unchanged); "components": also drop every connected region of
+    q > sem_threshold that holds no pose landmark (false positives on frames with people fall
+    3x, but BlazePose finds one person only, so a second person is dropped: TUM IoU 0.77 ->
+    0.30); "off": the selfie mask as is."""
     every: int = 1
     """Run the person prior on every this-th frame only (1 = every frame). Between runs the frame
     has no semantic evidence (no d_sem, no M_sem at insertion); with Motion Permanence the
