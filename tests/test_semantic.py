@@ -188,6 +188,74 @@ def test_person_check_removes_the_selfie_models_false_positives(synth_people):
         SemanticConfig(person_check="maybe")
 
 
+def test_pose_check_cadence_holds_each_answer_for_its_interval():
+    """person_check_every=3 after a "yes", person_search_every=2 after a "no": the checks fall on
+    the calls worked out by hand below, each answer holds until the next check, and the selfie
+    model runs exactly on the frames whose held answer is "yes" (both models stubbed)."""
+    from types import SimpleNamespace
+
+    present = [0, 0, 1, 1, 1, 1, 1, 0, 0, 0, 0, 0, 1, 1]
+    # checks: 0 (no -> next 2), 2 (yes -> 5), 5 (yes -> 8), 8 (no -> 10), 10 (no -> 12), 12 (yes)
+    want_checks = [0, 2, 5, 8, 10, 12]
+    want_held = [0, 0, 1, 1, 1, 1, 1, 1, 0, 0, 0, 0, 1, 1]  # frame 7: a held "yes", no one there
+    p = MediaPipePersonPrior(0, person_check="frame", check_every=3, search_every=2)
+    checked, segmented, frame = [], [], [0]
+    pts = np.array([[4.0, 4.0]], np.float32)
+
+    def pose(img):
+        checked.append(frame[0])
+        return pts if present[frame[0]] else None
+
+    def seg(img):
+        segmented.append(frame[0])
+        return SimpleNamespace(segmentation_mask=np.full(img.shape[:2], 0.9, np.float32))
+
+    p.person_landmarks = pose
+    p.close()  # the real graphs are not needed; the stubs below stand in for them
+    p._pose, p._seg = object(), SimpleNamespace(process=seg)
+    q = []
+    for frame[0] in range(len(present)):
+        q.append(p.person_probability(np.zeros((8, 8, 3), np.uint8)))
+    assert checked == want_checks and p.checks == len(want_checks)
+    assert segmented == [i for i, h in enumerate(want_held) if h]
+    assert [int(x.max() > 0) for x in q] == want_held
+    with pytest.raises(ValueError, match="person_check_every"):
+        MediaPipePersonPrior(0, person_check="frame", check_every=0)
+    with pytest.raises(ValueError, match="person_search_every"):
+        SemanticConfig(person_search_every=1.5)
+
+
+def test_default_pose_check_cadence_confirms_the_same_frames_with_fewer_checks(synth_people):
+    """The default cadence (person_check_every=5, person_search_every=1) against a check on every
+    frame, on the synthetic stop_and_go sequence (empty, a person walks through, empty): at most
+    half the checks (measured: 14 of 30); the empty frames before the person give q = 0, and
+    after the person has left only the first person_check_every - 1 frames can keep a held
+    "yes"; no fewer person frames confirmed (one of slack: the pose model tracks across calls,
+    so skipped calls can change what a later check sees)."""
+    rgb, gt = synth_people
+    cfg = SemanticConfig(kind="mediapipe")
+    assert (cfg.person_check_every, cfg.person_search_every) == (5, 1)
+    empty = [i for i, g in enumerate(gt) if g.mean() == 0]
+    people = [i for i, g in enumerate(gt) if g.mean() > 0.01]
+    before = [i for i in empty if i < min(people)]
+    after = [i for i in empty if i > max(people)]
+    assert len(before) >= 3 and len(after) >= 3 and len(before) + len(after) == len(empty)
+    every = MediaPipePersonPrior(0, person_check="frame")
+    held = make_semantic_prior("mediapipe", cfg=cfg)
+    q_every = [every.person_probability(im) for im in rgb]
+    q_held = [held.person_probability(im) for im in rgb]
+    assert every.checks == len(rgb) and held.checks <= 0.5 * len(rgb)
+    assert all(q_held[i].max() == 0 for i in before)
+    kept = [q_held[i].max() > 0 for i in after]
+    n_kept = sum(kept)
+    assert n_kept <= cfg.person_check_every - 1 and kept == [True] * n_kept + [False] * (
+        len(after) - n_kept)
+    n_every = sum(q_every[i].max() > 0 for i in people)
+    n_held = sum(q_held[i].max() > 0 for i in people)
+    assert n_held >= n_every - 1
+    every.close(), held.close()
+
+
 def test_an_unclosed_mediapipe_prior_does_not_hang_the_interpreter_at_exit():
     """Regression: a finaliser that closed the pose graph at exit deadlocked the process."""
     import subprocess

@@ -81,10 +81,13 @@ class MediaPipePersonPrior(SemanticPrior):
     kind = "mediapipe"
 
     def __init__(self, model: int = 0, person_check: str = "off", region_threshold: float = 0.35,
-                 video: bool = True) -> None:
+                 video: bool = True, check_every: int = 1, search_every: int = 1) -> None:
         """``person_check`` (see ``SemanticConfig.person_check``): "off", "frame" or
         "components", with regions of q > ``region_threshold``; ``video``: the pose detector
-        tracks across calls (frames in order, faster) instead of detecting on each image alone."""
+        tracks across calls (frames in order, faster) instead of detecting on each image alone;
+        ``check_every`` / ``search_every``: after a check that found someone (found no one), the
+        next check is that many calls later, and the answer (and landmarks) holds in between
+        (``SemanticConfig.person_check_every`` / ``person_search_every``)."""
         try:
             from mediapipe.python.solutions import pose, selfie_segmentation
         except ImportError as e:
@@ -92,7 +95,15 @@ class MediaPipePersonPrior(SemanticPrior):
         if model not in (0, 1):
             raise ValueError(f"SemanticConfig.mediapipe_model must be 0 or 1, got {model!r}")
         check_person_check(person_check)
+        for name, v in (("person_check_every", check_every), ("person_search_every", search_every)):
+            if not (isinstance(v, int) and v >= 1):
+                raise ValueError(f"SemanticConfig.{name} must be an integer >= 1, got {v!r}")
         self.person_check = person_check
+        self.check_every, self.search_every = check_every, search_every
+        self.calls = 0
+        self.checks = 0  # pose-check runs, for tests and timing reports
+        self._next_check = 0  # call index of the next pose check
+        self._held: np.ndarray | None = None  # the last check's landmarks (None: no person)
         self.region_threshold = float(region_threshold)
         self._seg = selfie_segmentation.SelfieSegmentation(model_selection=int(model))
         self._pose = (pose.Pose(static_image_mode=not video, model_complexity=1,
@@ -111,7 +122,13 @@ class MediaPipePersonPrior(SemanticPrior):
         img = _to_uint8_rgb(rgb)
         pts = None
         if self._pose is not None:
-            pts = self.person_landmarks(img)
+            if self.calls >= self._next_check:
+                self._held = self.person_landmarks(img)
+                self.checks += 1
+                self._next_check = self.calls + (self.search_every if self._held is None
+                                                 else self.check_every)
+            self.calls += 1
+            pts = self._held
             if pts is None:  # no one in view: the segmentation is not even run
                 return np.zeros(img.shape[:2], np.float32)
         res = self._seg.process(img)
@@ -233,5 +250,7 @@ def make_semantic_prior(kind: str = "none", folder=None, *, cfg: SemanticConfig 
     if kind == "none":
         return NullPersonPrior()
     if kind == "mediapipe":
-        return MediaPipePersonPrior(cfg.mediapipe_model, cfg.person_check, cfg.sem_threshold)
+        return MediaPipePersonPrior(cfg.mediapipe_model, cfg.person_check, cfg.sem_threshold,
+                                    check_every=cfg.person_check_every,
+                                    search_every=cfg.person_search_every)
     return FolderPersonPrior(folder if folder is not None else cfg.folder, invert=cfg.folder_invert)
