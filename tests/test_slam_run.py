@@ -212,6 +212,99 @@ def test_semantic_every_runs_the_person_prior_on_every_kth_frame(static_seq):
         SemanticConfig(every=0)
 
 
+@pytest.mark.parametrize("ahead", [8, 0])
+def test_person_prior_prefetch_runs_in_order_during_mapping_and_feeds_the_right_frame(static_seq,
+                                                                                     ahead):
+    """semantic.prefetch_frames: the priors of the next frames are computed on the worker thread
+    only while a keyframe is mapped (or in line when a frame needs one the worker has not
+    reached); each due frame (semantic.every = 2) is computed exactly once and in order; and
+    frame t's filter gets frame t's prior: the stub returns q = index / 10, so d_sem is known.
+    With 0 every call runs in line."""
+    import threading
+
+    from mope.permanence import semantic_evidence
+    from mope.slam.api import open_for_slam
+    from mope.slam.system import System
+
+    cfg = apply_overrides(SlamConfig(), {**FAST, "semantic.every": 2,
+                                         "semantic.prefetch_frames": ahead})
+    seq = open_for_slam(static_seq, cfg)
+    system = System(cfg, seq.intrinsics)
+    calls, used, mapping = [], [], [False]
+    main = threading.current_thread().name
+
+    class Stub:
+        closed = False
+
+        def person_probability(self, rgb, frame_index=None, name=None):
+            calls.append((frame_index, threading.current_thread().name, mapping[0]))
+            return np.full(np.shape(rgb)[:2], frame_index / 10, np.float32)
+
+        def close(self):
+            Stub.closed = True
+
+    system.semantic = Stub()
+    semantic, map_keyframe = system._semantic, system.mapper.map_keyframe
+    system._semantic = lambda frame: used.append((frame.index, semantic(frame))) or used[-1][1]
+
+    def flagged(*a, **k):
+        mapping[0] = True
+        try:
+            return map_keyframe(*a, **k)
+        finally:
+            mapping[0] = False
+
+    system.mapper.map_keyframe = flagged
+    n = len(seq)
+    frames = [seq[i] for i in range(n)]
+    for i in range(n):
+        system.process(frames[i], upcoming=frames[i + 1:])
+    due = [i for i in range(n) if i % 2 == 0]
+    assert [c[0] for c in calls] == [seq[i].index for i in due]
+    on_worker = [c for c in calls if c[1] != main]
+    assert all(c[1].startswith("mope-person-prior") and c[2] for c in on_worker)
+    assert all(not c[2] for c in calls if c[1] == main)
+    if ahead:  # frame 0 is a keyframe: its mapping computes the next due frames' priors
+        pf = system.prefetch
+        assert pf.ahead >= 1 and pf.ahead + pf.waited == len(on_worker)
+        assert pf.in_line + pf.ahead + pf.waited == len(due)
+    else:
+        assert not on_worker and system.prefetch is None
+    pc = system.cfg.permanence
+    for i, (index, (d_sem, m_sem)) in enumerate(used):
+        assert index == seq[i].index
+        if i % 2:
+            assert d_sem is None and m_sem is None
+        else:
+            want = semantic_evidence(torch.full((system.H, system.W), index / 10), pc.sem_floor,
+                                     pc.sem_threshold)
+            assert torch.equal(d_sem.cpu(), want) and bool(m_sem.any()) == (index / 10 > 0.5)
+    system.close()
+    assert Stub.closed and system.prefetch is None
+    system.close()  # idempotent
+
+
+def test_run_keeps_the_frames_before_an_unreadable_one(static_seq, tmp_path):
+    """run_slam reads one frame ahead (for the prior's prefetch); an unreadable frame still
+    stops the run at that frame, with the frames before it processed and kept, and an error that
+    names the file."""
+    import shutil
+
+    from mope.data import DataError
+
+    data = tmp_path / "seq"
+    shutil.copytree(static_seq, data)
+    bad = sorted((data / "rgb").glob("*.png"))[4]
+    bad.write_bytes(b"not a png")
+    out = tmp_path / "run"
+    with pytest.raises(DataError, match=bad.name):
+        run_slam(data, out, apply_overrides(SlamConfig(), FAST), progress=False)
+    lines = [ln for ln in (out / "traj_est.txt").read_text().splitlines()
+             if not ln.startswith("#")]
+    assert len(lines) == 4
+    assert json.loads((out / "timing.json").read_text())["frames"] == 4
+
+
 def test_frame_aligns_to_its_own_map_without_bias(tmp_path):
     """Frame 0 tracked against the map built from it must come back at the identity. The
     tracker works at the map's resolution by default (tracking.resolution_scale = None): at

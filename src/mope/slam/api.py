@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections import deque
 from pathlib import Path
 from typing import Callable
 
@@ -77,10 +78,23 @@ def run_slam(data: Path, out: Path, cfg: SlamConfig, progress: bool = True,
     metrics: dict = {}
     timing: dict = {}
     completed = False
+    # read ahead so the person prior of the next frames can run during keyframe mapping; a
+    # frame that fails to read is kept as its error and raised when the run reaches it
+    ahead = cfg.semantic.prefetch_frames if system.semantic is not None else 0
+    buf: deque = deque()
+    read = 0
     try:
         for i in range(n):
-            frame = seq[i]
-            res = system.process(frame)
+            while read < n and read <= i + ahead and not (buf and isinstance(buf[-1], Exception)):
+                try:
+                    buf.append(seq[read])
+                except Exception as e:
+                    buf.append(e)
+                read += 1
+            frame = buf.popleft()
+            if isinstance(frame, Exception):
+                raise frame
+            res = system.process(frame, upcoming=[f for f in buf if not isinstance(f, Exception)])
             writer.write(frame.timestamp, res.pose_c2w)
             est[i], ts[i] = res.pose_c2w, frame.timestamp
             if frame.pose_c2w is not None:
@@ -99,6 +113,7 @@ def run_slam(data: Path, out: Path, cfg: SlamConfig, progress: bool = True,
         finish_ms = system.finish()["ms"]
         completed = True
     finally:
+        system.close()
         writer.close()
         if bar is not None:
             bar.close()

@@ -11,6 +11,7 @@
 from __future__ import annotations
 
 import time
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -24,6 +25,7 @@ from mope.slam.config import SlamConfig, resolve
 from mope.slam.gaussians import GaussianMap, render_map
 from mope.slam.keyframes import Keyframe, KeyframeManager
 from mope.slam.mapper import Mapper
+from mope.slam.prefetch import PriorPrefetch
 from mope.slam.tracker import Tracker, TrackResult
 
 STAGES = ("uncertainty", "filter", "tracking", "mapping", "total")
@@ -169,6 +171,7 @@ class System:
         self.lost_frames = 0
         self.totals = {k: 0.0 for k in STAGES}
         self._sync = self.device.type == "cuda"
+        self.prefetch: PriorPrefetch | None = None  # made at the first frame it is used for
         self._warm_up_kernels()
 
     def _scaled_camera(self, s: float, name: str) -> tuple[tuple[int, int], Tensor]:
@@ -218,24 +221,41 @@ class System:
         d = torch.where(torch.isfinite(d) & (d > 0), d, torch.zeros_like(d))
         return rgb, d
 
-    def _semantic(self, rgb: Tensor, frame: Frame) -> tuple[Tensor | None, Tensor | None]:
+    def _wants_prior(self, count: int) -> bool:
+        return self.semantic is not None and count % self.cfg.semantic.every == 0
+
+    def _queue_priors(self, upcoming) -> None:
+        """Queue the person prior of the frames after this one (``semantic.prefetch_frames``)."""
+        if self.semantic is None or self.cfg.semantic.prefetch_frames <= 0:
+            return
+        for j, f in enumerate(list(upcoming)[:self.cfg.semantic.prefetch_frames]):
+            if self._wants_prior(self.frames + 1 + j):
+                if self.prefetch is None:
+                    self.prefetch = PriorPrefetch(self.semantic)
+                self.prefetch.submit(self.frames + 1 + j, f)
+
+    def _semantic(self, frame: Frame) -> tuple[Tensor | None, Tensor | None]:
         """(d_sem, M_sem) from the person prior, or (None, None) when it is off."""
-        if self.semantic is None or self.frames % self.cfg.semantic.every != 0:
+        if not self._wants_prior(self.frames):
             return None, None
         from mope.uncertainty import person_mask
 
-        q = torch.as_tensor(self.semantic.person_probability(rgb, frame_index=frame.index),
-                            dtype=torch.float32, device=self.device)
+        q = self.prefetch.take(self.frames, frame) if self.prefetch is not None else \
+            self.semantic.person_probability(frame.rgb, frame_index=frame.index)
+        q = torch.as_tensor(q, dtype=torch.float32, device=self.device)
         pc = self.cfg.permanence
         return (semantic_evidence(q, pc.sem_floor, pc.sem_threshold),
                 person_mask(q, self.cfg.semantic.mask_threshold))
 
-    def process(self, frame: Frame) -> FrameResult:
-        """One iteration of Algorithm 1."""
+    def process(self, frame: Frame, upcoming=()) -> FrameResult:
+        """One iteration of Algorithm 1. ``upcoming``: the frames that follow, in order, as far
+        as the caller has read them (``run_slam`` reads ``semantic.prefetch_frames`` ahead);
+        their person prior is computed while this frame's keyframe is mapped."""
         cfg = self.cfg
         tm = _Timer(self._sync)
         tm.start()
         t0 = time.perf_counter()
+        self._queue_priors(upcoming)
         with torch.no_grad():
             rgb, depth = self._read(frame)                                           # 1 read
             first = len(self.map) == 0
@@ -246,7 +266,7 @@ class System:
             tm.lap("tracking")
             feats = self.extractor(rgb)                                               # 3 beta_t
             beta = self.uncertainty.predict(feats, (self.H, self.W))
-            d_sem, m_sem = self._semantic(rgb, frame)
+            d_sem, m_sem = self._semantic(frame)
             tm.lap("uncertainty")
             support = (_upsample(render.alpha, (self.H, self.W)) > cfg.permanence.unc_support_alpha
                        if cfg.permanence.unc_support_alpha > 0 and not first else None)
@@ -284,8 +304,11 @@ class System:
         if is_kf:
             kf = self._make_keyframe(frame.index, pose, rgb_map, depth_map, p, beta, feats, m_sem)
             self.keyframes.add(kf)
-            map_info = self.mapper.map_keyframe(kf, self.keyframes.window(),        # 6 map
-                                                self.keyframes.evidence_set())
+            with self.prefetch.open() if self.prefetch is not None else nullcontext():
+                map_info = self.mapper.map_keyframe(kf, self.keyframes.window(),    # 6 map
+                                                    self.keyframes.evidence_set())
+        if self.prefetch is not None:
+            self.prefetch.settle()  # a prior call in flight ends inside the timed span
         tm.lap("mapping")
         self.motion.update(pose, tracked=not track.lost)
         tm.ms["total"] = (time.perf_counter() - t0) * 1000
@@ -328,9 +351,17 @@ class System:
         t0 = time.perf_counter()
         info = self.mapper.refine(self.keyframes.keyframes, self.keyframes.evidence_set())
         info["ms"] = (time.perf_counter() - t0) * 1000
+        self.close()
+        return info
+
+    def close(self) -> None:
+        """Stop the prior's worker thread and close the prior (idempotent; ``finish`` calls it,
+        ``run_slam`` also on failure)."""
+        if self.prefetch is not None:
+            self.prefetch.shutdown()
+            self.prefetch = None
         if self.semantic is not None:
             self.semantic.close()
-        return info
 
     # ------------------------------------------------------------------ helpers for outputs
     def render(self, pose_c2w, full_resolution: bool = True):

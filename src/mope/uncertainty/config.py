@@ -176,11 +176,23 @@ class SemanticConfig:
     """After the pose check finds no one, check again this many frames later; in between the
     frame has q = 0 and the selfie model is not run. 1 (every frame) by default: the pose model
     detects a person walking in only intermittently, and skipping checks then delays them by
-    several frames (same sequence, 2: 15 person frames confirmed)."""
+    several frames (same sequence, 2: 15 person frames confirmed); with ``prefetch`` the
+    check runs beside the SLAM work anyway."""
     every: int = 1
     """Run the person prior on every this-th frame only (1 = every frame). Between runs the frame
     has no semantic evidence (no d_sem, no M_sem at insertion); with Motion Permanence the
     posterior carries the last evidence forward, which is what makes a lower rate affordable."""
+    prefetch_frames: int = 8
+    """Compute the person prior of up to this many upcoming frames on a worker thread while a
+    keyframe is mapped (``run_slam`` reads that many frames ahead; 0 = in line on each frame).
+    The results are those of running it in line: the same calls, in the same order, one at a
+    time (``mope.slam.prefetch``). Why: on a CPU, MediaPipe's TFLite runtime runs on the core
+    that the mapping's Python-bound small-tensor work leaves idle (measured at 320x240 on 2
+    cores: 10 frames of the prior beside 10 mapping iterations, 103 of its 104 ms hidden).
+    Beside tracking it only competes for the cores (a one-frame look-ahead that ran there: no
+    net gain), and the uncertainty features (torch) do not overlap even with mapping (11 %
+    slower than one after the other), so the baseline has nothing to gain from the same
+    arrangement. Keyframes come every ~7 frames at 320x240, so 8 covers the frames between."""
     sem_threshold: float = 0.35
     """d_sem threshold on q: q > sem_threshold gives d_sem = sem_floor + (1 - sem_floor)
     (q - sem_threshold) / (1 - sem_threshold), else 0 (DESIGN.md section 3)."""
@@ -200,4 +212,7 @@ class SemanticConfig:
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"SemanticConfig.{name} must be an integer >= 1, got {v!r}")
+        if not (isinstance(self.prefetch_frames, int) and self.prefetch_frames >= 0):
+            raise ValueError(f"SemanticConfig.prefetch_frames must be an integer >= 0, got "
+                             f"{self.prefetch_frames!r}")
         check_person_check(self.person_check)

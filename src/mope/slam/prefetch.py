@@ -1,0 +1,120 @@
+"""Run the person prior of upcoming frames on a worker thread while a keyframe is mapped.
+
+Why: on a CPU the mapping's optimisation loop is Python-bound small-tensor work that leaves a
+core idle, and MediaPipe's TFLite runtime can use it (measured at 320x240 on 2 cores: 10 frames
+of the prior beside 10 mapping iterations, 103 of its 104 ms hidden). Beside tracking and the
+uncertainty features it only competes for the same cores (no gain, measured), so the worker
+computes only while the system opens the gate around keyframe mapping, or while the main thread
+waits for a result it needs now.
+
+Guarantees (the prior keeps state across calls, e.g. its pose-check cadence):
+* every frame's prior is computed once, and frames are computed in the order they are taken;
+* at most one call of the prior runs at a time (the lock);
+* computation happens only while the gate is open or in line in the main thread, and
+  ``settle`` waits for a call in flight, so all of it lies inside the system's timed spans.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+from concurrent.futures import Future
+from contextlib import contextmanager
+
+import numpy as np
+
+from mope.data import Frame
+
+
+class PriorPrefetch:
+    """``prior``: a ``SemanticPrior``. Counts are the system's frame counters (0, 1, ...)."""
+
+    def __init__(self, prior) -> None:
+        self.prior = prior
+        self._jobs: dict[int, Future] = {}
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._gate = threading.Event()
+        self._lock = threading.Lock()
+        self._stopping = False
+        self.ahead = 0   # results the worker had computed before they were needed
+        self.in_line = 0  # results computed in the main thread (the worker had not started)
+        self.waited = 0  # results the main thread waited for (the worker had started)
+        # a daemon thread, not a ThreadPoolExecutor: the executor's exit hook joins its workers,
+        # and one parked at the closed gate of a System nobody closed would hang the exit
+        self._worker = threading.Thread(target=self._run, name="mope-person-prior", daemon=True)
+        self._worker.start()
+
+    def _run(self) -> None:
+        while True:
+            item = self._queue.get()
+            if item is None:
+                return
+            job, frame = item
+            if not job.set_running_or_notify_cancel():  # cancelled: taken in line
+                continue
+            try:
+                job.set_result(self._job(frame))
+            except BaseException as e:  # handed to whoever takes the result
+                job.set_exception(e)
+
+    def _compute(self, frame: Frame) -> np.ndarray:
+        return self.prior.person_probability(frame.rgb, frame_index=frame.index)
+
+    def _job(self, frame: Frame) -> np.ndarray:
+        while True:
+            self._gate.wait()
+            if self._stopping:
+                return None
+            with self._lock:
+                if self._gate.is_set():  # not closed while this job waited for the lock
+                    return self._compute(frame)
+
+    def submit(self, count: int, frame: Frame) -> None:
+        """Queue ``frame`` (the ``count``-th frame) unless it is queued already. Submit counts
+        in increasing order: the worker runs its queue in that order."""
+        if count not in self._jobs:
+            self._jobs[count] = job = Future()
+            self._queue.put((job, frame))
+
+    def take(self, count: int, frame: Frame) -> np.ndarray:
+        """The prior of ``frame``: the worker's result, or computed now. Call with the gate
+        closed, for counts in increasing order."""
+        job = self._jobs.pop(count, None)
+        if job is None or job.cancel():  # not started: compute in line (the worker is parked)
+            with self._lock:
+                self.in_line += 1
+                return self._compute(frame)
+        if job.done():
+            self.ahead += 1
+            return job.result()
+        self.waited += 1
+        self._gate.set()  # started, parked at the gate (or computing): let it finish
+        try:
+            return job.result()
+        finally:
+            self._gate.clear()
+
+    @contextmanager
+    def open(self):
+        """Let the worker compute while the body runs (keyframe mapping)."""
+        self._gate.set()
+        try:
+            yield
+        finally:
+            self._gate.clear()
+
+    def settle(self) -> None:
+        """Wait for a call of the prior in flight (the gate is closed, so no new one starts)."""
+        with self._lock:
+            pass
+
+    def shutdown(self) -> None:
+        """Drop the queued jobs and stop the worker (a job parked at the gate returns None)."""
+        self._stopping = True
+        for job in self._jobs.values():
+            job.cancel()
+        self._jobs.clear()
+        self._queue.put(None)
+        self._gate.set()
+        self._worker.join()
+        self._gate.clear()

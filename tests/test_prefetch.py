@@ -1,0 +1,110 @@
+"""mope.slam.prefetch.PriorPrefetch: the person prior of upcoming frames on a worker thread,
+computed only while the gate is open, once per frame, in order, one call at a time."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from mope.data import Frame
+from mope.slam.prefetch import PriorPrefetch
+
+
+def _frame(i: int) -> Frame:
+    return Frame(index=i, timestamp=float(i), rgb=np.zeros((4, 6, 3), np.float32), depth=None)
+
+
+class Recorder:
+    """A prior that logs (frame index, thread name) and checks that no two calls overlap."""
+
+    def __init__(self, delay: float = 0.0, fail_on: int | None = None) -> None:
+        self.calls: list[tuple[int, str]] = []
+        self.delay, self.fail_on = delay, fail_on
+        self._busy = threading.Lock()
+
+    def person_probability(self, rgb, frame_index=None, name=None):
+        assert self._busy.acquire(blocking=False), "two calls of the prior at once"
+        try:
+            self.calls.append((frame_index, threading.current_thread().name))
+            time.sleep(self.delay)
+            if frame_index == self.fail_on:
+                raise OSError(f"mask of frame {frame_index} unreadable")
+            return np.full(np.shape(rgb)[:2], frame_index, np.float32)
+        finally:
+            self._busy.release()
+
+
+def test_nothing_runs_while_the_gate_is_closed_and_all_runs_while_open():
+    rec = Recorder()
+    pf = PriorPrefetch(rec)
+    for i in range(1, 5):
+        pf.submit(i, _frame(i))
+    time.sleep(0.2)
+    assert rec.calls == []  # closed gate: the worker is parked
+    with pf.open():
+        deadline = time.time() + 10
+        while len(rec.calls) < 4 and time.time() < deadline:
+            time.sleep(0.01)
+    pf.settle()
+    assert [c[0] for c in rec.calls] == [1, 2, 3, 4]
+    assert all(c[1] == "mope-person-prior" for c in rec.calls)
+    for i in range(1, 5):
+        assert pf.take(i, _frame(i)).max() == i
+    assert (pf.ahead, pf.in_line, pf.waited) == (4, 0, 0)
+    pf.shutdown()
+    assert not pf._worker.is_alive()
+
+
+def test_a_frame_the_worker_has_not_reached_is_computed_now_and_in_order():
+    """Gate never opened: the first queued job is parked on the worker (taken by letting it
+    through), the later ones are still queued (computed in line); the order holds throughout."""
+    rec = Recorder(delay=0.01)
+    pf = PriorPrefetch(rec)
+    for i in range(5):
+        pf.submit(i, _frame(i))
+    time.sleep(0.1)  # the worker picks job 0 and parks at the gate
+    got = [float(pf.take(i, _frame(i)).max()) for i in range(5)]
+    pf.settle()
+    assert got == [0, 1, 2, 3, 4]
+    assert [c[0] for c in rec.calls] == [0, 1, 2, 3, 4]
+    assert pf.ahead + pf.in_line + pf.waited == 5 and pf.waited >= 1
+    assert sum(c[1] == threading.current_thread().name for c in rec.calls) == pf.in_line
+    assert pf.take(7, _frame(7)).max() == 7  # never submitted: in line
+    pf.shutdown()
+
+
+def test_an_error_of_the_prior_reaches_the_frame_that_takes_it():
+    rec = Recorder(fail_on=2)
+    pf = PriorPrefetch(rec)
+    for i in range(1, 4):
+        pf.submit(i, _frame(i))
+    with pf.open():
+        time.sleep(0.2)
+    pf.settle()
+    assert pf.take(1, _frame(1)).max() == 1
+    with pytest.raises(OSError, match="frame 2"):
+        pf.take(2, _frame(2))
+    assert pf.take(3, _frame(3)).max() == 3
+    pf.shutdown()
+
+
+def test_an_unclosed_prefetch_does_not_hang_the_interpreter_at_exit():
+    """Regression guard: a worker parked at the closed gate must not block the exit (the thread
+    pool of concurrent.futures joins its workers at exit; ours is a daemon)."""
+    code = ("import numpy as np\n"
+            "from mope.data import Frame\n"
+            "from mope.slam.prefetch import PriorPrefetch\n"
+            "class P:\n"
+            "    def person_probability(self, rgb, frame_index=None, name=None):\n"
+            "        return np.zeros(rgb.shape[:2], np.float32)\n"
+            "pf = PriorPrefetch(P())\n"
+            "for i in range(3):\n"
+            "    pf.submit(i, Frame(index=i, timestamp=0.0, rgb=np.zeros((2, 2, 3)), depth=None))\n"
+            "print('ok')\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr[-2000:]
