@@ -1,12 +1,14 @@
 """SLAM targets of issue 5, side by side: mope vs memoryless on static / stop_and_go / linger.
 
     python benchmarks/slam.py [--frames 60] [--width 320] [--height 240] [--scenarios ...]
-                              [--out DIR] [--json OUT] [--set key=value ...]
+                              [--out DIR] [--json OUT] [--set key=value ...] [--repeat R]
 
 Prints, per scenario: ATE (cm) of both methods and their ratio (target: <= 0.85 on dynamic
 scenarios, mope within 5 % of memoryless and < 1 cm on static), ghost-region PSNR and its
 difference (target >= +1 dB), Gaussians, ms/frame (target: mope <= memoryless, >= 1 frame/s),
-the filter's share of the frame time (target <= 2 %), and peak RSS.
+the filter's share of the frame time (target <= 2 %), and peak RSS. With ``--repeat R`` each
+method runs R times, in alternating order (A B, B A, ...) so that a slow drift of the machine
+falls on both, and every number is the mean over the runs (``runs`` in the JSON holds each).
 """
 
 from __future__ import annotations
@@ -38,6 +40,8 @@ def main(argv=None) -> int:
                     help="config overrides for both methods, e.g. mapping.iterations=10")
     ap.add_argument("--warmup-frames", type=int, default=8,
                     help="untimed run of each method on this many frames first (0: none)")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="runs per method, in alternating order; numbers are means over runs")
     ap.add_argument("--no-progress", action="store_true")
     a = ap.parse_args(argv)
 
@@ -57,16 +61,31 @@ def main(argv=None) -> int:
             warm_up(data, a.out / "_warmup",
                     [apply_overrides(SlamConfig(method=m), overrides) for m in a.methods],
                     a.warmup_frames)
-        results[sc] = {}
-        for method in a.methods:
-            cfg = apply_overrides(SlamConfig(method=method), overrides)
-            r = run_slam(data, a.out / f"{sc}_{method}", cfg, progress=not a.no_progress)
-            results[sc][method] = {"metrics": r["metrics"], "timing": r["timing"]}
+        runs: dict = {m: [] for m in a.methods}
+        for rep in range(max(1, a.repeat)):
+            for method in (a.methods if rep % 2 == 0 else a.methods[::-1]):
+                cfg = apply_overrides(SlamConfig(method=method), overrides)
+                out = a.out / (f"{sc}_{method}" if a.repeat <= 1 else f"{sc}_{method}_r{rep}")
+                r = run_slam(data, out, cfg, progress=not a.no_progress)
+                runs[method].append({"metrics": r["metrics"], "timing": r["timing"]})
+        results[sc] = {m: {**mean_runs(rs), "runs": rs} for m, rs in runs.items()}
     print(table(results))
     if a.json:
         a.json.parent.mkdir(parents=True, exist_ok=True)
         a.json.write_text(json.dumps(results, indent=2, default=str))
     return 0
+
+
+def mean_runs(runs: list[dict]):
+    """The mean of every number found at the same place in all ``runs`` (nested dicts); other
+    values (and numbers missing or None in some run) are taken from the first run."""
+    first = runs[0]
+    if isinstance(first, dict):
+        return {k: mean_runs([r[k] for r in runs]) if all(isinstance(r, dict) and k in r
+                                                          for r in runs) else v
+                for k, v in first.items()}
+    nums = [r for r in runs if isinstance(r, (int, float)) and not isinstance(r, bool)]
+    return sum(nums) / len(nums) if len(nums) == len(runs) else first
 
 
 def _f(x, scale=1.0, nd=2):
@@ -84,7 +103,7 @@ def table(results: dict) -> str:
             lines.append(
                 f"{sc:<12} {method:<11} {_f(m.get('ate_rmse_m'), 100):>7} "
                 f"{_f(m.get('ghost_psnr_db')):>9} {_f(m.get('bg_psnr_db')):>7} "
-                f"{m.get('num_gaussians', 0):>7} {_f(ms['total'], 1, 0):>7} "
+                f"{m.get('num_gaussians', 0):>7.0f} {_f(ms['total'], 1, 0):>7} "
                 f"{_f(1000 / ms['total'] if ms['total'] else None, 1, 2):>5} "
                 f"{_f(ms['filter'] / ms['total'] if ms['total'] else None, 100, 2):>8} "
                 f"{_f(t.get('peak_rss_mb'), 1, 0):>7}")
