@@ -76,16 +76,21 @@ def main(argv=None) -> int:
     return 0
 
 
-def mean_runs(runs: list[dict]):
-    """The mean of every number found at the same place in all ``runs`` (nested dicts); other
-    values (and numbers missing or None in some run) are taken from the first run."""
+def mean_runs(runs: list, key: str = ""):
+    """The mean of every number found at the same place in all ``runs`` (nested dicts); the
+    maximum for ``peak_*`` keys (a process's running peak: only the largest means anything);
+    all() for flags; other values (and numbers missing or None in some run) from the first."""
     first = runs[0]
     if isinstance(first, dict):
-        return {k: mean_runs([r[k] for r in runs]) if all(isinstance(r, dict) and k in r
-                                                          for r in runs) else v
+        return {k: mean_runs([r[k] for r in runs], k) if all(isinstance(r, dict) and k in r
+                                                             for r in runs) else v
                 for k, v in first.items()}
+    if all(isinstance(r, bool) for r in runs):
+        return all(runs)
     nums = [r for r in runs if isinstance(r, (int, float)) and not isinstance(r, bool)]
-    return sum(nums) / len(nums) if len(nums) == len(runs) else first
+    if len(nums) != len(runs):
+        return first
+    return max(nums) if key.startswith("peak_") else sum(nums) / len(nums)
 
 
 def _f(x, scale=1.0, nd=2):

@@ -20,17 +20,19 @@ def _frame(i: int) -> Frame:
 
 
 class Recorder:
-    """A prior that logs (frame index, thread name) and checks that no two calls overlap."""
+    """A prior that logs (frame index, thread name, the frame the test is taking) and checks
+    that no two calls overlap."""
 
     def __init__(self, delay: float = 0.0, fail_on: int | None = None) -> None:
-        self.calls: list[tuple[int, str]] = []
+        self.calls: list[tuple[int, str, int | None]] = []
+        self.taking: int | None = None
         self.delay, self.fail_on = delay, fail_on
         self._busy = threading.Lock()
 
     def person_probability(self, rgb, frame_index=None, name=None):
         assert self._busy.acquire(blocking=False), "two calls of the prior at once"
         try:
-            self.calls.append((frame_index, threading.current_thread().name))
+            self.calls.append((frame_index, threading.current_thread().name, self.taking))
             time.sleep(self.delay)
             if frame_index == self.fail_on:
                 raise OSError(f"mask of frame {frame_index} unreadable")
@@ -56,25 +58,36 @@ def test_nothing_runs_while_the_gate_is_closed_and_all_runs_while_open():
     for i in range(1, 5):
         assert pf.take(i, _frame(i)).max() == i
     assert (pf.ahead, pf.in_line, pf.waited) == (4, 0, 0)
+    assert all(taking is None for _, _, taking in rec.calls)
     pf.shutdown()
     assert not pf._worker.is_alive()
 
 
-def test_a_frame_the_worker_has_not_reached_is_computed_now_and_in_order():
-    """Gate never opened: the first queued job is parked on the worker (taken by letting it
-    through), the later ones are still queued (computed in line); the order holds throughout."""
+def test_with_the_gate_closed_each_frame_is_computed_only_while_it_is_taken():
+    """Gate never opened: a job the worker has picked up is let through alone when its frame is
+    taken, one it has not is computed in line; either way no prior runs ahead of its frame (the
+    worker must not slip into the next job while the main thread waits), and the order holds."""
     rec = Recorder(delay=0.01)
     pf = PriorPrefetch(rec)
     for i in range(5):
         pf.submit(i, _frame(i))
     time.sleep(0.1)  # the worker picks job 0 and parks at the gate
-    got = [float(pf.take(i, _frame(i)).max()) for i in range(5)]
+    got = []
+    for i in range(5):
+        rec.taking = i
+        got.append(float(pf.take(i, _frame(i)).max()))
+        rec.taking = None
+        time.sleep(0.05)  # room for the worker to run ahead, which it must not
     pf.settle()
     assert got == [0, 1, 2, 3, 4]
     assert [c[0] for c in rec.calls] == [0, 1, 2, 3, 4]
-    assert pf.ahead + pf.in_line + pf.waited == 5 and pf.waited >= 1
+    assert all(index == taking for index, _, taking in rec.calls)
+    assert pf.ahead == 0 and pf.in_line + pf.waited == 5 and pf.waited >= 1
     assert sum(c[1] == threading.current_thread().name for c in rec.calls) == pf.in_line
     assert pf.take(7, _frame(7)).max() == 7  # never submitted: in line
+    pf.submit(8, _frame(8))
+    with pytest.raises(ValueError, match="queued as index 8 but processed as 9"):
+        pf.take(8, _frame(9))
     pf.shutdown()
 
 
@@ -84,12 +97,14 @@ def test_an_error_of_the_prior_reaches_the_frame_that_takes_it():
     for i in range(1, 4):
         pf.submit(i, _frame(i))
     with pf.open():
-        time.sleep(0.2)
-    pf.settle()
+        deadline = time.time() + 10
+        while not all(job.done() for job, _ in pf._jobs.values()) and time.time() < deadline:
+            time.sleep(0.01)
     assert pf.take(1, _frame(1)).max() == 1
     with pytest.raises(OSError, match="frame 2"):
         pf.take(2, _frame(2))
     assert pf.take(3, _frame(3)).max() == 3
+    assert pf.ahead == 3  # the error too was computed ahead, and raised when taken
     pf.shutdown()
 
 

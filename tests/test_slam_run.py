@@ -237,7 +237,8 @@ def test_person_prior_prefetch_runs_in_order_during_mapping_and_feeds_the_right_
         closed = False
 
         def person_probability(self, rgb, frame_index=None, name=None):
-            calls.append((frame_index, threading.current_thread().name, mapping[0]))
+            gate_open = system.prefetch is not None and system.prefetch._open
+            calls.append((frame_index, threading.current_thread().name, mapping[0], gate_open))
             return np.full(np.shape(rgb)[:2], frame_index / 10, np.float32)
 
         def close(self):
@@ -262,7 +263,8 @@ def test_person_prior_prefetch_runs_in_order_during_mapping_and_feeds_the_right_
     due = [i for i in range(n) if i % 2 == 0]
     assert [c[0] for c in calls] == [seq[i].index for i in due]
     on_worker = [c for c in calls if c[1] != main]
-    assert all(c[1].startswith("mope-person-prior") and c[2] for c in on_worker)
+    # the gate opens only around map_keyframe (set just before the flag, so check both)
+    assert all(c[1].startswith("mope-person-prior") and c[3] for c in on_worker)
     assert all(not c[2] for c in calls if c[1] == main)
     if ahead:  # frame 0 is a keyframe: its mapping computes the next due frames' priors
         pf = system.prefetch
@@ -285,9 +287,10 @@ def test_person_prior_prefetch_runs_in_order_during_mapping_and_feeds_the_right_
 
 
 def test_run_keeps_the_frames_before_an_unreadable_one(static_seq, tmp_path):
-    """run_slam reads one frame ahead (for the prior's prefetch); an unreadable frame still
-    stops the run at that frame, with the frames before it processed and kept, and an error that
-    names the file."""
+    """With a person prior run_slam reads semantic.prefetch_frames ahead (a folder prior on the
+    sequence's masks here), so frame 4 is read while frame 0 runs; the unreadable frame still
+    stops the run at that frame, with the frames before it processed and kept, and an error
+    that names the file."""
     import shutil
 
     from mope.data import DataError
@@ -297,8 +300,11 @@ def test_run_keeps_the_frames_before_an_unreadable_one(static_seq, tmp_path):
     bad = sorted((data / "rgb").glob("*.png"))[4]
     bad.write_bytes(b"not a png")
     out = tmp_path / "run"
+    cfg = apply_overrides(SlamConfig(), {**FAST, "semantic.kind": "folder",
+                                         "semantic.folder": str(data / "mask")})
+    assert cfg.semantic.prefetch_frames >= 4
     with pytest.raises(DataError, match=bad.name):
-        run_slam(data, out, apply_overrides(SlamConfig(), FAST), progress=False)
+        run_slam(data, out, cfg, progress=False)
     lines = [ln for ln in (out / "traj_est.txt").read_text().splitlines()
              if not ln.startswith("#")]
     assert len(lines) == 4

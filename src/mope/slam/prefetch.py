@@ -9,9 +9,9 @@ waits for a result it needs now.
 
 Guarantees (the prior keeps state across calls, e.g. its pose-check cadence):
 * every frame's prior is computed once, and frames are computed in the order they are taken;
-* at most one call of the prior runs at a time (the lock);
-* computation happens only while the gate is open or in line in the main thread, and
-  ``settle`` waits for a call in flight, so all of it lies inside the system's timed spans.
+* at most one call of the prior runs at a time, and the worker computes only while the gate is
+  open or while the main thread waits for that very job; closing the gate and ``settle`` wait
+  for a call in flight, so all of it lies inside the system's timed spans.
 """
 
 from __future__ import annotations
@@ -31,10 +31,12 @@ class PriorPrefetch:
 
     def __init__(self, prior) -> None:
         self.prior = prior
-        self._jobs: dict[int, Future] = {}
+        self._jobs: dict[int, tuple[Future, int]] = {}  # count -> (job, frame index)
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
-        self._gate = threading.Event()
-        self._lock = threading.Lock()
+        # one condition guards the gate state, and its lock is held while the prior computes
+        self._cond = threading.Condition()
+        self._open = False  # keyframe mapping runs: the worker may compute any queued job
+        self._urgent: Future | None = None  # the main thread waits for this job
         self._stopping = False
         self.ahead = 0   # results the worker had computed before they were needed
         self.in_line = 0  # results computed in the main thread (the worker had not started)
@@ -53,68 +55,78 @@ class PriorPrefetch:
             if not job.set_running_or_notify_cancel():  # cancelled: taken in line
                 continue
             try:
-                job.set_result(self._job(frame))
+                job.set_result(self._job(job, frame))
             except BaseException as e:  # handed to whoever takes the result
                 job.set_exception(e)
 
     def _compute(self, frame: Frame) -> np.ndarray:
         return self.prior.person_probability(frame.rgb, frame_index=frame.index)
 
-    def _job(self, frame: Frame) -> np.ndarray:
-        while True:
-            self._gate.wait()
+    def _job(self, job: Future, frame: Frame) -> np.ndarray | None:
+        with self._cond:
+            self._cond.wait_for(lambda: self._open or self._urgent is job or self._stopping)
             if self._stopping:
                 return None
-            with self._lock:
-                if self._gate.is_set():  # not closed while this job waited for the lock
-                    return self._compute(frame)
+            return self._compute(frame)
 
     def submit(self, count: int, frame: Frame) -> None:
         """Queue ``frame`` (the ``count``-th frame) unless it is queued already. Submit counts
         in increasing order: the worker runs its queue in that order."""
         if count not in self._jobs:
-            self._jobs[count] = job = Future()
+            job: Future = Future()
+            self._jobs[count] = (job, frame.index)
             self._queue.put((job, frame))
 
     def take(self, count: int, frame: Frame) -> np.ndarray:
         """The prior of ``frame``: the worker's result, or computed now. Call with the gate
         closed, for counts in increasing order."""
-        job = self._jobs.pop(count, None)
+        job, index = self._jobs.pop(count, (None, None))
+        if job is not None and index != frame.index:
+            raise ValueError(f"person prior prefetch: frame {count} was queued as index {index} "
+                             f"but processed as {frame.index} (upcoming frames must be the "
+                             f"frames that are processed next)")
         if job is None or job.cancel():  # not started: compute in line (the worker is parked)
-            with self._lock:
+            with self._cond:
                 self.in_line += 1
                 return self._compute(frame)
         if job.done():
             self.ahead += 1
             return job.result()
         self.waited += 1
-        self._gate.set()  # started, parked at the gate (or computing): let it finish
+        with self._cond:  # started and parked: let this job (only) through
+            self._urgent = job
+            self._cond.notify_all()
         try:
             return job.result()
         finally:
-            self._gate.clear()
+            with self._cond:
+                self._urgent = None
 
     @contextmanager
     def open(self):
-        """Let the worker compute while the body runs (keyframe mapping)."""
-        self._gate.set()
+        """Let the worker compute while the body runs (keyframe mapping). Closing waits for a
+        call in flight."""
+        with self._cond:
+            self._open = True
+            self._cond.notify_all()
         try:
             yield
         finally:
-            self._gate.clear()
+            with self._cond:
+                self._open = False
 
     def settle(self) -> None:
-        """Wait for a call of the prior in flight (the gate is closed, so no new one starts)."""
-        with self._lock:
+        """Wait for a call of the prior in flight."""
+        with self._cond:
             pass
 
     def shutdown(self) -> None:
         """Drop the queued jobs and stop the worker (a job parked at the gate returns None)."""
-        self._stopping = True
-        for job in self._jobs.values():
+        with self._cond:
+            self._stopping = True
+            self._cond.notify_all()
+        for job, _ in self._jobs.values():
             job.cancel()
         self._jobs.clear()
         self._queue.put(None)
-        self._gate.set()
         self._worker.join()
-        self._gate.clear()

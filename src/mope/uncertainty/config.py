@@ -164,20 +164,20 @@ class SemanticConfig:
     3x, but BlazePose finds one person only, so a second person is dropped: TUM IoU 0.77 ->
     0.30); "off": the selfie mask as is."""
     person_check_every: int = 5
-    """After the pose check finds someone, check again this many frames later and hold the "yes"
-    (and, for "components", the landmarks) in between; the selfie model still runs on every
-    frame. The pose model is ~80 % of the prior's cost (21-28 ms per 320x240 frame against 5-6 ms
+    """After the pose check finds someone, check again this many runs of the prior later (frames,
+    with ``every`` = 1) and hold the "yes" (and, for "components", the landmarks) in between; the
+    selfie model still runs each time. The pose model is ~80 % of the prior's cost (21-28 ms per 320x240 frame against 5-6 ms
     for the selfie model), and whether someone is in view changes far more slowly than the frame
     rate. A held "yes" also bridges the pose model's misses on frames with a person (synthetic
     stop_and_go, 160x120: 21 of 23 person frames confirmed against 17 when checking every
     frame, with 14 checks instead of 30). Price: after the last person leaves, up to
     ``person_check_every - 1`` frames keep the selfie mask (its false positives included)."""
     person_search_every: int = 1
-    """After the pose check finds no one, check again this many frames later; in between the
-    frame has q = 0 and the selfie model is not run. 1 (every frame) by default: the pose model
-    detects a person walking in only intermittently, and skipping checks then delays them by
-    several frames (same sequence, 2: 15 person frames confirmed); with ``prefetch`` the
-    check runs beside the SLAM work anyway."""
+    """After the pose check finds no one, check again this many runs of the prior later; in
+    between q = 0 and the selfie model is not run. 1 by default: the pose model detects a person
+    walking in only intermittently, and skipping checks then delays them by several frames (same
+    sequence, 2: 15 person frames confirmed); with ``prefetch_frames`` the checks mostly run
+    beside keyframe mapping, on the core it leaves idle."""
     every: int = 1
     """Run the person prior on every this-th frame only (1 = every frame). Between runs the frame
     has no semantic evidence (no d_sem, no M_sem at insertion); with Motion Permanence the
