@@ -71,7 +71,9 @@ def test_with_the_gate_closed_each_frame_is_computed_only_while_it_is_taken():
     pf = PriorPrefetch(rec)
     for i in range(5):
         pf.submit(i, _frame(i))
-    time.sleep(0.1)  # the worker picks job 0 and parks at the gate
+    deadline = time.time() + 10  # the worker picks job 0 and parks at the gate
+    while not pf._jobs[0][0].running() and time.time() < deadline:
+        time.sleep(0.01)
     got = []
     for i in range(5):
         rec.taking = i
