@@ -223,6 +223,9 @@ def test_pose_check_cadence_holds_each_answer_for_its_interval():
         MediaPipePersonPrior(0, person_check="frame", check_every=0)
     with pytest.raises(ValueError, match="person_search_every"):
         SemanticConfig(person_search_every=1.5)
+    with pytest.raises(ValueError, match="prefetch_frames must be an integer >= 0"):
+        SemanticConfig(prefetch_frames=-1)
+    assert SemanticConfig(prefetch_frames=0).prefetch_frames == 0
 
 
 def test_default_pose_check_cadence_confirms_the_same_frames_with_fewer_checks(synth_people):

@@ -22,6 +22,12 @@ def check_person_check(value: str) -> None:
         raise ValueError(f"SemanticConfig.person_check must be one of {PERSON_CHECKS}, got {value!r}")
 
 
+def check_count(name: str, value, minimum: int = 1) -> None:
+    """ValueError naming ``SemanticConfig.<name>`` unless ``value`` is an integer >= minimum."""
+    if not (isinstance(value, int) and value >= minimum):
+        raise ValueError(f"SemanticConfig.{name} must be an integer >= {minimum}, got {value!r}")
+
+
 @dataclass
 class UncertaintyConfig:
     # --- features -------------------------------------------------------------------------------
@@ -206,13 +212,7 @@ class SemanticConfig:
             raise ValueError(f"SemanticConfig.kind must be one of {SEMANTIC_KINDS}, got {self.kind!r}")
         if not 0 <= self.sem_threshold < 1:
             raise ValueError(f"SemanticConfig.sem_threshold must be in [0, 1), got {self.sem_threshold!r}")
-        if not (isinstance(self.every, int) and self.every >= 1):
-            raise ValueError(f"SemanticConfig.every must be an integer >= 1, got {self.every!r}")
-        for name in ("person_check_every", "person_search_every"):
-            v = getattr(self, name)
-            if not (isinstance(v, int) and v >= 1):
-                raise ValueError(f"SemanticConfig.{name} must be an integer >= 1, got {v!r}")
-        if not (isinstance(self.prefetch_frames, int) and self.prefetch_frames >= 0):
-            raise ValueError(f"SemanticConfig.prefetch_frames must be an integer >= 0, got "
-                             f"{self.prefetch_frames!r}")
+        for name in ("every", "person_check_every", "person_search_every"):
+            check_count(name, getattr(self, name))
+        check_count("prefetch_frames", self.prefetch_frames, minimum=0)
         check_person_check(self.person_check)
