@@ -6,6 +6,8 @@
 Prints, per scenario: ATE (cm) of both methods and their ratio (target: <= 0.85 on dynamic
 scenarios, mope within 5 % of memoryless and < 1 cm on static), ghost-region PSNR and its
 difference (target >= +1 dB), Gaussians, ms/frame (target: mope <= memoryless, >= 1 frame/s),
+the CPU time of all threads per frame (cpu ms: the work; against ms/frame it shows how busy the
+cores are, e.g. ~2x on 2 saturated cores, where any work a method adds costs wall time too),
 the filter's share of the frame time (target <= 2 %), and peak RSS. With ``--repeat R`` each
 method runs R times, in alternating order (A B, B A, ...) so that a slow drift of the machine
 falls on both, and every number is the mean over the runs (``runs`` in the JSON holds each).
@@ -99,7 +101,7 @@ def _f(x, scale=1.0, nd=2):
 
 def table(results: dict) -> str:
     head = (f"{'scenario':<12} {'method':<11} {'ATE cm':>7} {'ghost dB':>9} {'bg dB':>7} "
-            f"{'Gauss':>7} {'ms/fr':>7} {'fps':>5} {'filter%':>8} {'RSS MB':>7}")
+            f"{'Gauss':>7} {'ms/fr':>7} {'cpu ms':>7} {'fps':>5} {'filter%':>8} {'RSS MB':>7}")
     lines = [head, "-" * len(head)]
     for sc, per in results.items():
         for method, r in per.items():
@@ -109,6 +111,7 @@ def table(results: dict) -> str:
                 f"{sc:<12} {method:<11} {_f(m.get('ate_rmse_m'), 100):>7} "
                 f"{_f(m.get('ghost_psnr_db')):>9} {_f(m.get('bg_psnr_db')):>7} "
                 f"{m.get('num_gaussians', 0):>7.0f} {_f(ms['total'], 1, 0):>7} "
+                f"{_f(t.get('cpu_ms_per_frame'), 1, 0):>7} "
                 f"{_f(1000 / ms['total'] if ms['total'] else None, 1, 2):>5} "
                 f"{_f(ms['filter'] / ms['total'] if ms['total'] else None, 100, 2):>8} "
                 f"{_f(t.get('peak_rss_mb'), 1, 0):>7}")
@@ -117,11 +120,13 @@ def table(results: dict) -> str:
             ea, eb = a["metrics"].get("ate_rmse_m"), b["metrics"].get("ate_rmse_m")
             ga, gb = a["metrics"].get("ghost_psnr_db"), b["metrics"].get("ghost_psnr_db")
             ta, tb = a["timing"]["ms_per_frame"]["total"], b["timing"]["ms_per_frame"]["total"]
+            ca, cb = a["timing"].get("cpu_ms_per_frame"), b["timing"].get("cpu_ms_per_frame")
             lines.append(
                 f"{'':<12} {'mope/memo':<11} ATE ratio {_f(ea / eb if ea and eb else None)}"
                 f"  ghost diff {_f(ga - gb if ga is not None and gb is not None else None)} dB"
                 f"  Gaussians ratio {_f(a['metrics']['num_gaussians'] / max(b['metrics']['num_gaussians'], 1))}"
-                f"  time ratio {_f(ta / tb if tb else None)}")
+                f"  time ratio {_f(ta / tb if tb else None)}"
+                f"  CPU-time ratio {_f(ca / cb if ca and cb else None)}")
     return "\n".join(lines)
 
 

@@ -80,7 +80,11 @@ def write_json(path: Path, data: dict) -> None:
 def timing_summary(system, frames: int, finish_ms: float | None, wall_s: float) -> dict:
     n = max(frames, 1)
     ms = {k: v / n for k, v in system.totals.items()}
-    out = {"ms_per_frame": ms, "peak_rss_mb": peak_rss_mb(), "num_gaussians": len(system.map),
+    # cpu_ms_per_frame: CPU time of all the process's threads (the prior's worker included)
+    # inside process(), per frame: the work done. Against the wall-clock total it shows whether
+    # the cores were saturated (then added work costs wall time one for one) or left idle.
+    out = {"ms_per_frame": ms, "cpu_ms_per_frame": system.cpu_ms / n,
+           "peak_rss_mb": peak_rss_mb(), "num_gaussians": len(system.map),
            "frames": frames, "keyframes": len(system.keyframes), "lost_frames": system.lost_frames,
            "filter_share": ms["filter"] / ms["total"] if ms["total"] > 0 else None,
            "fps": frames / wall_s if wall_s > 0 else None, "wall_s": wall_s,

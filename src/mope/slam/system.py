@@ -170,6 +170,7 @@ class System:
         self.frames = 0
         self.lost_frames = 0
         self.totals = {k: 0.0 for k in STAGES}
+        self.cpu_ms = 0.0  # process CPU time (all threads) spent inside process(), summed
         self._sync = self.device.type == "cuda"
         self.prefetch: PriorPrefetch | None = None  # made at the first frame it is used for
         self._warm_up_kernels()
@@ -254,7 +255,7 @@ class System:
         cfg = self.cfg
         tm = _Timer(self._sync)
         tm.start()
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         self._queue_priors(upcoming)
         with torch.no_grad():
             rgb, depth = self._read(frame)                                           # 1 read
@@ -312,6 +313,7 @@ class System:
         tm.lap("mapping")
         self.motion.update(pose, tracked=not track.lost)
         tm.ms["total"] = (time.perf_counter() - t0) * 1000
+        self.cpu_ms += (time.process_time() - c0) * 1000
         self.frames += 1
         self.lost_frames += int(track.lost)
         for k in STAGES:
