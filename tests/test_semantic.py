@@ -228,35 +228,41 @@ def test_pose_check_cadence_holds_each_answer_for_its_interval():
     assert SemanticConfig(prefetch_frames=0).prefetch_frames == 0
 
 
-def test_default_pose_check_cadence_confirms_the_same_frames_with_fewer_checks(synth_people):
-    """The default cadence (person_check_every=5, person_search_every=1) against a check on every
-    frame, on the synthetic stop_and_go sequence (empty, a person walks through, empty): at most
-    half the checks (measured: 14 of 30); the empty frames before the person give q = 0, and
-    after the person has left only the first person_check_every - 1 frames can keep a held
-    "yes"; no fewer person frames confirmed (one of slack: the pose model tracks across calls,
-    so skipped calls can change what a later check sees)."""
+def test_default_pose_check_cadence_against_checking_every_frame(synth_people):
+    """On the synthetic stop_and_go sequence (empty, a person walks through, empty), against a
+    check on every frame: holding a "yes" for person_check_every=5 frames confirms no fewer
+    person frames with at most half the checks (measured: 19 against 17 of 23, 14 checks of 30;
+    one of slack: the pose model tracks across calls, so skipped calls change what a later check
+    sees). The default also searches only every 2nd frame while no one is in view: fewer checks
+    still, and the price, a later first "yes", stays bounded (measured: 11 checks, 15 of 23
+    confirmed). Both keep q = 0 on the empty frames before the person, and after the person has
+    left only the first person_check_every - 1 frames can keep a held "yes"."""
     rgb, gt = synth_people
     cfg = SemanticConfig(kind="mediapipe")
-    assert (cfg.person_check_every, cfg.person_search_every) == (5, 1)
+    assert (cfg.person_check_every, cfg.person_search_every) == (5, 2)
     empty = [i for i, g in enumerate(gt) if g.mean() == 0]
     people = [i for i, g in enumerate(gt) if g.mean() > 0.01]
     before = [i for i in empty if i < min(people)]
     after = [i for i in empty if i > max(people)]
     assert len(before) >= 3 and len(after) >= 3 and len(before) + len(after) == len(empty)
-    every = MediaPipePersonPrior(0, person_check="frame")
-    held = make_semantic_prior("mediapipe", cfg=cfg)
-    q_every = [every.person_probability(im) for im in rgb]
-    q_held = [held.person_probability(im) for im in rgb]
-    assert every.checks == len(rgb) and held.checks <= 0.5 * len(rgb)
-    assert all(q_held[i].max() == 0 for i in before)
-    kept = [q_held[i].max() > 0 for i in after]
-    n_kept = sum(kept)
-    assert n_kept <= cfg.person_check_every - 1 and kept == [True] * n_kept + [False] * (
-        len(after) - n_kept)
-    n_every = sum(q_every[i].max() > 0 for i in people)
-    n_held = sum(q_held[i].max() > 0 for i in people)
-    assert n_held >= n_every - 1
-    every.close(), held.close()
+    priors = {"every": MediaPipePersonPrior(0, person_check="frame"),
+              "hold": MediaPipePersonPrior(0, person_check="frame", check_every=5, search_every=1),
+              "default": make_semantic_prior("mediapipe", cfg=cfg)}
+    q = {k: [p.person_probability(im) for im in rgb] for k, p in priors.items()}
+    checks = {k: p.checks for k, p in priors.items()}
+    confirmed = {k: sum(qk[i].max() > 0 for i in people) for k, qk in q.items()}
+    assert checks["every"] == len(rgb) and checks["hold"] <= 0.5 * len(rgb)
+    assert checks["default"] < checks["hold"]
+    assert confirmed["hold"] >= confirmed["every"] - 1
+    assert confirmed["default"] >= 0.6 * confirmed["every"]
+    for k in ("hold", "default"):
+        assert all(q[k][i].max() == 0 for i in before), k
+        kept = [q[k][i].max() > 0 for i in after]
+        n_kept = sum(kept)
+        assert n_kept <= cfg.person_check_every - 1, k
+        assert kept == [True] * n_kept + [False] * (len(after) - n_kept), k
+    for p in priors.values():
+        p.close()
 
 
 def test_an_unclosed_mediapipe_prior_does_not_hang_the_interpreter_at_exit():
