@@ -367,3 +367,16 @@ def test_warm_up_runs_each_config_on_the_first_frames(static_seq, tmp_path):
         assert t["frames"] == 3 and t["completed"] and c["method"] == method
     warm_up(static_seq, tmp_path / "none", cfgs, frames=0)
     assert not (tmp_path / "none").exists()
+
+
+def test_two_runs_of_one_seed_are_identical(tmp_path):
+    """Same data, same config, same result to the bit, with the threads torch uses: trajectory
+    and map. At 320x240 the uncertainty regulariser sees ~300 cells, where its former gather
+    backward summed in a thread-timing order and the two maps differed from the first keyframe
+    on (160x120 was too small to show it)."""
+    seq = _synth(tmp_path / "seq", "static", 4, 320, 240)
+    outs = [tmp_path / f"run{i}" for i in (0, 1)]
+    for out in outs:
+        run_slam(seq, out, apply_overrides(SlamConfig(), FAST), progress=False)
+    for name in ("traj_est.txt", "map.ply"):
+        assert (outs[0] / name).read_bytes() == (outs[1] / name).read_bytes(), name

@@ -267,6 +267,27 @@ def test_similarity_variance_matches_brute_force():
         assert float(got) == pytest.approx(float(np.mean(var)), rel=1e-5, abs=1e-7)
 
 
+def test_similarity_variance_gradient_is_bitwise_repeatable_with_threads():
+    """Same inputs, same gradient, to the bit, with 2 threads at the size a 320x240 run uses
+    (300 cells, top-128). Regression: a gather's backward (index_put_ accumulate) summed in an
+    order that depends on thread timing, so two runs of one seed drifted apart (measured: this
+    check failed 7 of 7 times)."""
+    g = torch.Generator().manual_seed(0)
+    feats, beta0 = torch.rand(300, 112, generator=g), torch.rand(300, generator=g) + 0.1
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        grads = []
+        for _ in range(6):
+            b = beta0.clone().requires_grad_(True)
+            similarity_variance(b, feats.clone(), threshold=0.75, topk=128).backward()
+            grads.append(b.grad)
+    finally:
+        torch.set_num_threads(threads)
+    assert grads[0].abs().sum() > 0
+    assert all(torch.equal(grads[0], x) for x in grads[1:])
+
+
 def test_loss_gradients_analytic_and_gradcheck():
     torch.manual_seed(2)
     beta = (torch.rand(4, 5, dtype=torch.float64) + 0.2).requires_grad_()

@@ -121,11 +121,15 @@ def similarity_variance(beta: Tensor, feats: Tensor, *, threshold: float = 0.75,
     sim = fn @ fn.T
     k = min(int(topk), sim.shape[1])
     top_sim, top_idx = torch.topk(sim, k=k, dim=-1)
+    # S_i as a dense (N, N) 0/1 matrix (the size of sim), not a gather beta[top_idx]: the gather's
+    # backward accumulates into beta with index_put_, whose CPU summation order changes with
+    # thread timing, so two runs of the same seed drifted apart (measured: mapping diverged at
+    # the first keyframe with 2 threads). Matmul and row sums reduce in a fixed order.
     m = (top_sim > threshold).to(beta.dtype)
-    nb = beta[top_idx]  # (N, k)
-    cnt = m.sum(-1).clamp_min(1.0)
-    mean = (nb * m).sum(-1) / cnt
-    var = (((nb - mean[:, None]) ** 2) * m).sum(-1) / cnt
+    w = torch.zeros_like(sim, dtype=beta.dtype).scatter_(1, top_idx, m)  # (N, N)
+    cnt = w.sum(-1).clamp_min(1.0)
+    mean = (w @ beta) / cnt
+    var = (w * (beta[None, :] - mean[:, None]) ** 2).sum(-1) / cnt
     return var.mean()
 
 
