@@ -181,15 +181,19 @@ class SemanticConfig:
     person_search_every: int = 2
     """After the pose check finds no one, check again this many runs of the prior later; in
     between q = 0 and the selfie model is not run. While no one is in view the search is the
-    prior's whole cost (the pose detector, ~13 ms per 320x240 frame, plus ~6 ms it costs the
-    torch work after it through the caches), so 2 halves it on scenes without people (static,
-    320x240, 3 seeds: mope 1.04x the baseline's time, against 1.09x with 1). It delays the first
-    "yes" for a person walking in: on synthetic stop_and_go at 160x120, 15 of 23 person frames
-    confirmed against 21 with 1, because the pose model detects a person walking in only
-    intermittently. The SLAM results do not show it, because a walking person is also caught by
-    the uncertainty evidence and the posterior carries it (320x240, 5 seeds, mope against the
-    baseline: ghost PSNR +1.21 / +5.88 dB on stop_and_go / linger with 2, +1.18 / +6.00 with 1,
-    ATE within run-to-run noise); 3 starts to cost ghost PSNR on stop_and_go (+0.96 dB)."""
+    prior's whole cost: the pose detector, ~13 ms per 320x240 frame, plus ~6 ms it adds to the
+    torch work that follows (measured on the feature extractor; a 20 ms pause in between does not
+    remove it, so it is not spinning threads). Computed ahead beside mapping it hides little on
+    2 cores (static: 1.105x the baseline's time in line, 1.09x ahead; the process's CPU time is
+    ~1.9x its wall time, so both cores are busy), and 2 halves it where no one is (static,
+    320x240, 3 seeds: mope 0.99x the baseline's time). It delays the first "yes" for a
+    person walking in: on synthetic stop_and_go at 160x120 (30 frames), 15 of 23 person frames
+    confirmed against 19 with 1 (11 checks against 14), because the pose model detects a person
+    walking in only intermittently. The SLAM results do not show it: a walking person is also
+    caught by the uncertainty evidence, and the posterior carries it (320x240, 5 seeds, mope
+    against the baseline: ghost PSNR +1.21 / +5.88 dB on stop_and_go / linger with 2, +1.18 /
+    +6.00 with 1, ATE within run-to-run noise); 3 starts to cost ghost PSNR on stop_and_go
+    (+0.96 dB)."""
     every: int = 1
     """Run the person prior on every this-th frame only (1 = every frame). Between runs the frame
     has no semantic evidence (no d_sem, no M_sem at insertion); with Motion Permanence the
