@@ -175,7 +175,7 @@ class SemanticConfig:
     selfie model still runs each time. The pose model is ~80 % of the prior's cost (21-28 ms per 320x240 frame against 5-6 ms
     for the selfie model), and whether someone is in view changes far more slowly than the frame
     rate. A held "yes" also bridges the pose model's misses on frames with a person (synthetic
-    stop_and_go, 160x120: 21 of 23 person frames confirmed against 17 when checking every
+    stop_and_go, 160x120: 19 of 23 person frames confirmed against 17 when checking every
     frame, with 14 checks instead of 30). Price: after the last person leaves, up to
     ``person_check_every - 1`` frames keep the selfie mask (its false positives included)."""
     person_search_every: int = 2
