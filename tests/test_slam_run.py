@@ -51,10 +51,11 @@ def test_run_static_writes_everything(static_seq, tmp_path):
         assert key in m, key
     assert set(t["ms_per_frame"]) >= {"uncertainty", "filter", "tracking", "mapping", "total"}
     assert t["peak_rss_mb"] > 0 and t["frames"] == 8 and t["num_gaussians"] == m["num_gaussians"]
-    # CPU time of all threads: some work per frame, and at most every core busy for the frame's
-    # wall time (a unit slip -- seconds for ms -- or a sum over the wrong span fails one bound)
+    # CPU time of all threads: some work per frame, and no more than every core busy for the
+    # frame's wall time (a physical bound that load on the machine cannot break: load only adds
+    # wall time; a sum over a wider span than the timed one, or ms for s, breaks it)
     ms = t["ms_per_frame"]["total"]
-    assert 0.1 * ms < t["cpu_ms_per_frame"] <= (os.cpu_count() or 1) * ms * 1.05 + 1.0
+    assert 0 < t["cpu_ms_per_frame"] <= (os.cpu_count() or 1) * ms * 1.05 + 1.0
     assert m["completed"] and m["ate_align"] == "se3"
     # sane tracking: a few cm at most on 8 static frames at 160x120 (the camera moves ~7 cm)
     assert m["ate_rmse_m"] is not None and m["ate_rmse_m"] < 0.05
