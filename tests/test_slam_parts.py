@@ -159,6 +159,30 @@ def test_tracker_recovers_after_consecutive_lost_frames():
     assert empty.lost and "valid pixels" in empty.reason
 
 
+def test_robust_weight_is_the_irls_weight_of_its_loss():
+    """w(r) = rho'(r) / r for the textbook losses (written out here, differentiated by autograd):
+    Cauchy rho = k^2/2 log(1 + (r/k)^2), Huber rho = r^2/2 inside k, k|r| - k^2/2 outside."""
+    from mope.slam.tracker import robust_weight
+
+    k = 2.5
+    r = torch.linspace(-20, 20, 401, dtype=torch.float64)
+    r = r[r.abs() > 1e-3].requires_grad_(True)
+    losses = {"cauchy": 0.5 * k * k * torch.log1p((r / k) ** 2),
+              "huber": torch.where(r.abs() <= k, 0.5 * r * r, k * r.abs() - 0.5 * k * k)}
+    for name, rho in losses.items():
+        (psi,) = torch.autograd.grad(rho.sum(), r)
+        w = robust_weight(r.detach(), k, name)
+        assert torch.allclose(w, psi / r.detach(), rtol=1e-9, atol=1e-12), name
+        assert float(w.max()) <= 1.0 and float(w.min()) > 0.0
+    # Cauchy redescends: a 20-sigma residual keeps 1.5 % of its weight (Huber: 12.5 %), and its
+    # pull w r falls with |r| beyond k (Huber's stays at k)
+    big = torch.tensor([20.0], dtype=torch.float64)
+    assert float(robust_weight(big, k, "cauchy")) == pytest.approx(1 / (1 + 64))
+    assert float(robust_weight(big, k, "huber")) == pytest.approx(k / 20)
+    with pytest.raises(ValueError, match="robust_kernel"):
+        robust_weight(big, k, "tukey")
+
+
 # ------------------------------------------------------------------ config
 
 

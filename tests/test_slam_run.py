@@ -381,3 +381,34 @@ def test_two_runs_of_one_seed_are_identical(tmp_path):
         run_slam(seq, out, apply_overrides(SlamConfig(), FAST), progress=False)
     for name in ("traj_est.txt", "map.ply"):
         assert (outs[0] / name).read_bytes() == (outs[1] / name).read_bytes(), name
+
+
+def test_a_crowd_entering_close_does_not_drag_the_pose(tmp_path):
+    """Regression (crowd, 320x240, seed 0, default config): at frames 10-12 people enter close
+    to the camera, covering 9-17 % of the image before the posterior holds them. With the Huber
+    kernel their residuals kept a linear pull and the tracked pose went 10 cm off at frame 11
+    (then 20 cm at frame 12, lost). The redescending Cauchy kernel (the default) keeps every
+    frame within 1.5 cm of the ground truth, relative to frame 0 (no alignment: 14 frames).
+    This test fails with tracking.robust_kernel=huber, tracking.robust_scale=1.5 (19.6 cm)."""
+    from mope.slam.api import open_for_slam
+    from mope.slam.system import System
+    from mope.synth import SynthConfig, generate
+
+    data = tmp_path / "crowd"
+    generate(SynthConfig(out=data, scenario="crowd", frames=60, width=320, height=240, seed=0,
+                         progress=False))
+    cfg = apply_overrides(SlamConfig(), {"max_frames": 14})
+    seq = open_for_slam(data, cfg)
+    system = System(cfg, seq.intrinsics)
+    errs = []
+    try:
+        for i in range(len(seq)):
+            f = seq[i]
+            res = system.process(f)
+            if i == 0:
+                E0, G0 = np.linalg.inv(res.pose_c2w), np.linalg.inv(f.pose_c2w)
+            errs.append(np.linalg.norm((E0 @ res.pose_c2w)[:3, 3] - (G0 @ f.pose_c2w)[:3, 3]))
+    finally:
+        system.close()
+    assert len(errs) == 14
+    assert max(errs) < 0.015, np.round(np.array(errs) * 100, 2)

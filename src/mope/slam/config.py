@@ -102,8 +102,13 @@ class TrackingConfig:
     """No depth residual where the render depth changes by more than this fraction per pixel."""
     depth_weight: float = 1.0
     """lambda_D: weight of the depth term relative to the photometric term."""
-    huber: float = 1.5
-    """Huber threshold on the normalised residual (robust weight)."""
+    robust_kernel: Literal["cauchy", "huber"] = "cauchy"
+    """Robust weight of a normalised residual r (IRLS): "cauchy" w = 1 / (1 + (r/k)^2), which
+    redescends, so a large coherent outlier (a person entering close to the camera, not yet in
+    the posterior) loses its pull on the pose; "huber" w = min(1, k/|r|) keeps a linear pull and
+    let such a region drag the pose by 10-20 cm (crowd, 320x240, seed 0)."""
+    robust_scale: float = 3.0
+    """k: scale of the robust kernel on the normalised residual."""
     alpha_valid: float = 0.95
     """A render pixel is valid for the residuals where its alpha exceeds this."""
     lm_damping: float = 1e-3

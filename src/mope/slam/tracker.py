@@ -11,7 +11,7 @@ sampled there. Residuals (normalised by sigma_I, sigma_D):
     r_D = D_r(pi(X')) - X'_z                   (only where the render is opaque)
 
 Jacobians wrt a left perturbation xi = (rho, phi) of T (geometry.py convention):
-dX'/dxi = [I, -[X']_x]. Per-pixel weights: (1 - p_t) w_t (the paper's omega~_t) x Huber x validity.
+dX'/dxi = [I, -[X']_x]. Per-pixel weights: (1 - p_t) w_t (the paper's omega~_t) x robust (Cauchy) weight x validity.
 The tracked camera-to-world pose is T_pred_c2w @ T.
 """
 
@@ -124,9 +124,15 @@ def _sample(maps: Tensor, uv: Tensor) -> Tensor:
                          align_corners=False)[0, :, 0]
 
 
-def _huber(r: Tensor, k: float) -> Tensor:
-    a = r.abs()
-    return torch.where(a <= k, torch.ones_like(a), k / a.clamp_min(1e-12))
+def robust_weight(r: Tensor, k: float, kernel: str = "cauchy") -> Tensor:
+    """IRLS weight rho'(r)/r of a normalised residual r (N,) for scale k > 0 -> (N,) in (0, 1].
+    cauchy: 1 / (1 + (r/k)^2); huber: 1 for |r| <= k, else k / |r|."""
+    if kernel == "cauchy":
+        return 1.0 / (1.0 + (r / k) ** 2)
+    if kernel == "huber":
+        a = r.abs()
+        return torch.where(a <= k, torch.ones_like(a), k / a.clamp_min(1e-12))
+    raise ValueError(f"tracking.robust_kernel must be 'cauchy' or 'huber', got {kernel!r}")
 
 
 def _normal_equations(lvl: _Level, T: Tensor, ab: Tensor, cfg: TrackingConfig):
@@ -182,8 +188,9 @@ def _normal_equations(lvl: _Level, T: Tensor, ab: Tensor, cfg: TrackingConfig):
     JD = torch.cat([chain(gD), torch.zeros_like(gD[:, :2])], -1) / sD[:, None]
     if not cfg.exposure:
         JI[:, 6:] = 0
-    wI = base * valid_I * _huber(rI, cfg.huber)
-    wD = cfg.depth_weight * base * valid_D * _huber(rD, cfg.huber)
+    k, kern = cfg.robust_scale, cfg.robust_kernel
+    wI = base * valid_I * robust_weight(rI, k, kern)
+    wD = cfg.depth_weight * base * valid_D * robust_weight(rD, k, kern)
     rI = torch.where(valid_I, rI, torch.zeros_like(rI))
     rD = torch.where(valid_D, rD, torch.zeros_like(rD))
     J = torch.cat([JI, JD], 0)
