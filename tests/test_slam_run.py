@@ -412,3 +412,35 @@ def test_a_crowd_entering_close_does_not_drag_the_pose(tmp_path):
         system.close()
     assert len(errs) == 14
     assert max(errs) < 0.015, np.round(np.array(errs) * 100, 2)
+
+
+@pytest.mark.parametrize("defer", [True, False])
+def test_a_frame_whose_residual_stays_high_is_not_made_a_keyframe(static_seq, defer,
+                                                                   monkeypatch):
+    """With a keyframe on every frame (max_interval 1), a frame whose tracking stays flagged
+    high-residual through the retry is skipped as a keyframe (keyframes.defer_suspect): a wrong
+    pose that becomes a keyframe is baked into the map."""
+    import mope.slam.tracker as tracker_mod
+    from mope.slam.api import open_for_slam
+    from mope.slam.system import System
+
+    cfg = apply_overrides(SlamConfig(), {**FAST, "keyframes.max_interval": 1,
+                                         "keyframes.defer_suspect": defer})
+    seq = open_for_slam(static_seq, cfg)
+    system = System(cfg, seq.intrinsics)
+    real_track = tracker_mod.Tracker.track
+    calls = []
+
+    def flag_frame_2(self, *args):
+        res = real_track(self, *args)
+        calls.append(system.frames)
+        if system.frames == 2:
+            res.high_residual, res.reason = True, "forced high residual"
+        return res
+
+    monkeypatch.setattr(tracker_mod.Tracker, "track", flag_frame_2)
+    res = [system.process(seq[i]) for i in range(4)]
+    assert calls.count(2) == 2  # frame 2 was retried from the last pose
+    assert [r.is_keyframe for r in res] == [True, True, not defer, True]
+    assert ("suspect" in res[2].info["keyframe_reason"]) == defer
+    system.close()

@@ -156,6 +156,11 @@ class KeyframeConfig:
     """W: mapping window = the last W keyframes."""
     evidence_keyframes: int = 30
     """Bounded set of keyframes kept for cleanup evidence (memory bounded)."""
+    defer_suspect: bool = True
+    """A frame whose tracking residual stays above ``tracking.max_residual_ratio`` x the running
+    median after the retry from the last pose is not made a keyframe: if its pose is wrong,
+    mapping it bakes the error into the map, and a wrong pose also looks like motion, which
+    itself asks for a keyframe. The next frame that tracks normally takes its place."""
 
 
 @dataclass

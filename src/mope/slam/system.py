@@ -294,8 +294,12 @@ class System:
             valid = depth_t > 0
             overlap = 0.0 if first or not bool(valid.any()) else \
                 float((render.alpha[valid] > 0.5).float().mean())
-            is_kf, kf_reason = (False, "lost") if track.lost else \
-                self.keyframes.is_keyframe(frame.index, pose, overlap)              # 6 keyframe?
+            if track.lost:
+                is_kf, kf_reason = False, "lost"
+            elif track.high_residual and cfg.keyframes.defer_suspect:
+                is_kf, kf_reason = False, "suspect pose (high residual)"
+            else:
+                is_kf, kf_reason = self.keyframes.is_keyframe(frame.index, pose, overlap)  # 6 kf?
         rgb_map, depth_map = (rgb_t, depth_t) if self.hw_map == self.hw_track else \
             (_resize(rgb, self.hw_map), _resize_depth(depth, self.hw_map))
         if not first and not track.lost:                                  # train beta model
