@@ -199,6 +199,12 @@ def test_config_overrides_and_unknown_key():
         apply_overrides(SlamConfig(), {"mapping.iterations": "many"})
     with pytest.raises(ValueError, match="method"):
         apply_overrides(SlamConfig(), {"method": "magic"})
+    # values: the error names the field
+    for key, bad in (("tracking.robust_kernel", "tukey"), ("tracking.robust_scale", 0.0),
+                     ("tracking.sigma_depth", -1.0), ("tracking.iterations", []),
+                     ("tracking.max_residual_ratio", 1.0)):
+        with pytest.raises(ValueError, match=key.split(".")[1]):
+            apply_overrides(SlamConfig(), {key: bad})
 
 
 def test_config_roundtrip_file_and_presets(tmp_path):

@@ -107,8 +107,11 @@ class TrackingConfig:
     redescends, so a large coherent outlier (a person entering close to the camera, not yet in
     the posterior) loses its pull on the pose; "huber" w = min(1, k/|r|) keeps a linear pull and
     let such a region drag the pose by 10-20 cm (crowd, 320x240, seed 0)."""
-    robust_scale: float = 3.0
-    """k: scale of the robust kernel on the normalised residual."""
+    robust_scale: float = 2.0
+    """k: scale of the robust kernel on the normalised residual. 320x240, 60 frames, mope ATE
+    with 2 against 3: stop_and_go 0.20 / 0.22 cm, linger 0.19 / 0.19, static 0.18 / 0.18, crowd
+    0.20 / 0.23, walk_through 0.20 / 0.21 (5, 5, 3, 3, 3 seeds; the baseline moves the same
+    way); both are far from Huber on crowd (seed 0: 2.81 cm)."""
     alpha_valid: float = 0.95
     """A render pixel is valid for the residuals where its alpha exceeds this."""
     lm_damping: float = 1e-3
@@ -138,6 +141,23 @@ class TrackingConfig:
     """Stop a level when the update norm falls below this."""
     depth_max: float = 10.0
     """Ignore input depth beyond this (m)."""
+
+    def __post_init__(self) -> None:
+        def check(name: str, ok: bool, what: str) -> None:
+            if not ok:
+                raise ValueError(f"TrackingConfig.{name} must be {what}, got {getattr(self, name)!r}")
+
+        check("robust_kernel", self.robust_kernel in ("cauchy", "huber"), "'cauchy' or 'huber'")
+        for name in ("robust_scale", "sigma_photo", "sigma_depth", "depth_max"):
+            v = getattr(self, name)
+            check(name, isinstance(v, (int, float)) and 0 < v < float("inf"), "positive and finite")
+        check("depth_weight", self.depth_weight >= 0, ">= 0")
+        check("max_residual_ratio", self.max_residual_ratio > 1, "> 1")
+        for name in ("pyramid_levels", "residual_history", "max_lost_frames"):
+            check(name, isinstance(getattr(self, name), int) and getattr(self, name) >= 1,
+                  "an int >= 1")
+        check("iterations", len(self.iterations) >= 1 and all(
+            isinstance(i, int) and i >= 0 for i in self.iterations), "a non-empty list of ints >= 0")
 
 
 @dataclass
