@@ -444,3 +444,31 @@ def test_a_frame_whose_residual_stays_high_is_not_made_a_keyframe(static_seq, de
     assert [r.is_keyframe for r in res] == [True, True, not defer, True]
     assert ("suspect" in res[2].info["keyframe_reason"]) == defer
     system.close()
+
+
+def test_demo_prints_the_table_and_regenerates_data_made_with_other_arguments(tmp_path, capsys,
+                                                                             monkeypatch):
+    """``mope demo`` end to end at a tiny size: both methods run, the table and summary.json
+    hold both rows; a second call with the same arguments reuses the sequence, one with another
+    size makes it anew (an old default's data is not silently reused)."""
+    import mope.synth as synth
+    from mope.slam.cli import demo_main
+
+    out = tmp_path / "demo"
+    args = ["--out", str(out), "--frames", "6", "--width", "96", "--height", "72",
+            "--warmup-frames", "0", "--no-progress"]
+    assert demo_main(args) == 0
+    text = capsys.readouterr().out
+    assert "mope " in text and "memoryless" in text and "ghost PSNR" in text
+    summary = json.loads((out / "summary.json").read_text())
+    assert set(summary) == {"mope", "memoryless"}
+    for row in summary.values():
+        assert row["metrics"]["ate_rmse_m"] is not None and row["metrics"]["num_gaussians"] > 0
+    made = []
+    real = synth.generate
+    monkeypatch.setattr(synth, "generate", lambda cfg: made.append(cfg) or real(cfg))
+    assert demo_main(args) == 0
+    assert made == []
+    assert demo_main(args[:6] + ["--height", "64", "--warmup-frames", "0", "--no-progress"]) == 0
+    assert len(made) == 1 and made[0].height == 64
+    assert json.loads((out / "data" / "meta.json").read_text())["height"] == 64

@@ -105,9 +105,12 @@ class DemoArgs:
     """Output folder (sequence in OUT/data, runs in OUT/mope and OUT/memoryless)."""
     frames: int = 40
     """Frames of the generated sequence."""
-    width: int = 160
-    """Image width."""
-    height: int = 120
+    width: int = 320
+    """Image width. 320x240 is the resolution of the SLAM targets (issue 5); at 160x120 the
+    person covers a few hundred pixels and the ghost-PSNR difference is within the run-to-run
+    spread of the map (4 seeds, 40 frames: -0.4 to +2.0 dB at 160x120, +0.8 to +4.0 dB at
+    320x240). ~40 s for both methods on 2 cores."""
+    height: int = 240
     """Image height."""
     seed: int = 0
     """Generator seed."""
@@ -117,6 +120,18 @@ class DemoArgs:
     """Untimed run of each method on this many frames before the timed runs."""
     progress: bool = True
     """Show progress bars."""
+
+
+def _demo_data_matches(data: Path, a: DemoArgs) -> bool:
+    """True when ``data`` already holds the sequence these arguments ask for (reused, not
+    regenerated); a folder from other arguments or an older default is generated anew."""
+    try:
+        meta = json.loads((data / "meta.json").read_text())
+    except (OSError, ValueError):
+        return False
+    want = {"scenario": a.scenario, "frames": a.frames, "width": a.width, "height": a.height,
+            "seed": a.seed}
+    return (data / "rgb.txt").is_file() and all(meta.get(k) == v for k, v in want.items())
 
 
 def demo_main(argv: list[str] | None = None) -> int:
@@ -129,7 +144,7 @@ def demo_main(argv: list[str] | None = None) -> int:
     a = tyro.cli(DemoArgs, args=argv, prog="mope demo")
     data = a.out / "data"
     t0 = time.perf_counter()
-    if not (data / "rgb.txt").is_file():
+    if not _demo_data_matches(data, a):
         from mope.synth import SynthConfig, generate
 
         generate(SynthConfig(out=data, scenario=a.scenario, frames=a.frames, width=a.width,
