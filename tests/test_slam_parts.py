@@ -205,6 +205,14 @@ def test_config_overrides_and_unknown_key():
                      ("tracking.max_residual_ratio", 1.0)):
         with pytest.raises(ValueError, match=key.split(".")[1]):
             apply_overrides(SlamConfig(), {key: bad})
+    for kw in ({"robust_kernel": "tukey"}, {"pyramid_levels": True}, {"robust_scale": "2"},
+               {"iterations": (3, -1)}):
+        with pytest.raises(ValueError, match=f"tracking.{next(iter(kw))}"):
+            TrackingConfig(**kw)
+    assert TrackingConfig(max_lost_frames=0, iterations=[4]).max_lost_frames == 0
+    # a key of an earlier version says what replaced it
+    with pytest.raises(ValueError, match="tracking.huber.*robust_scale"):
+        apply_overrides(SlamConfig(), {"tracking.huber": 1.5})
 
 
 def test_config_roundtrip_file_and_presets(tmp_path):

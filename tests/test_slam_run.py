@@ -418,8 +418,8 @@ def test_a_crowd_entering_close_does_not_drag_the_pose(tmp_path):
 def test_a_frame_whose_residual_stays_high_is_not_made_a_keyframe(static_seq, defer,
                                                                    monkeypatch):
     """With a keyframe on every frame (max_interval 1), a frame whose tracking stays flagged
-    high-residual through the retry is skipped as a keyframe (keyframes.defer_suspect): a wrong
-    pose that becomes a keyframe is baked into the map."""
+    high-residual through the retry is skipped as a keyframe (keyframes.defer_suspect), but at
+    most max_interval (here 1) of them in a row: suspect frames 2-5 give keyframes at 3 and 5."""
     import mope.slam.tracker as tracker_mod
     from mope.slam.api import open_for_slam
     from mope.slam.system import System
@@ -431,19 +431,24 @@ def test_a_frame_whose_residual_stays_high_is_not_made_a_keyframe(static_seq, de
     real_track = tracker_mod.Tracker.track
     calls = []
 
-    def flag_frame_2(self, *args):
+    def flag_frames_2_to_5(self, *args):
         res = real_track(self, *args)
         calls.append(system.frames)
-        if system.frames == 2:
+        if 2 <= system.frames <= 5:
             res.high_residual, res.reason = True, "forced high residual"
         return res
 
-    monkeypatch.setattr(tracker_mod.Tracker, "track", flag_frame_2)
-    res = [system.process(seq[i]) for i in range(4)]
-    assert calls.count(2) == 2  # frame 2 was retried from the last pose
-    assert [r.is_keyframe for r in res] == [True, True, not defer, True]
-    assert ("suspect" in res[2].info["keyframe_reason"]) == defer
-    system.close()
+    monkeypatch.setattr(tracker_mod.Tracker, "track", flag_frames_2_to_5)
+    try:
+        res = [system.process(seq[i]) for i in range(7)]
+    finally:
+        system.close()
+    assert all(calls.count(i) == 2 for i in range(2, 6))  # each was retried from the last pose
+    assert calls.count(6) == 1
+    assert [r.is_keyframe for r in res] == ([True, True, False, True, False, True, True] if defer
+                                            else [True] * 7)
+    assert [("suspect" in r.info["keyframe_reason"]) for r in res] == \
+        [False, False, defer, False, defer, False, False]
 
 
 def test_demo_prints_the_table_and_regenerates_data_made_with_other_arguments(tmp_path, capsys,
@@ -472,3 +477,10 @@ def test_demo_prints_the_table_and_regenerates_data_made_with_other_arguments(tm
     assert demo_main(args[:6] + ["--height", "64", "--warmup-frames", "0", "--no-progress"]) == 0
     assert len(made) == 1 and made[0].height == 64
     assert json.loads((out / "data" / "meta.json").read_text())["height"] == 64
+    # a data folder the generator did not make (say a real sequence) is never overwritten
+    mine = tmp_path / "mine"
+    (mine / "data").mkdir(parents=True)
+    (mine / "data" / "rgb.txt").write_text("# my own sequence\n")
+    assert demo_main(["--out", str(mine), "--no-progress"]) == 2
+    assert "did not generate" in capsys.readouterr().err
+    assert (mine / "data" / "rgb.txt").read_text() == "# my own sequence\n" and made[1:] == []

@@ -108,8 +108,9 @@ class DemoArgs:
     width: int = 320
     """Image width. 320x240 is the resolution of the SLAM targets (issue 5); at 160x120 the
     person covers a few hundred pixels and the ghost-PSNR difference is within the run-to-run
-    spread of the map (4 seeds, 40 frames: -0.4 to +2.0 dB at 160x120, +0.8 to +4.0 dB at
-    320x240). ~40 s for both methods on 2 cores."""
+    spread of the map (40 frames, mope against the baseline: seed 0 -0.4 dB at 160x120, seeds
+    1-3 +0.8 to +2.0 dB as last measured there with the Huber tracker; seeds 0-3 at 320x240
+    +0.8 to +4.0 dB). ~40 s for both methods on 2 cores."""
     height: int = 240
     """Image height."""
     seed: int = 0
@@ -123,14 +124,24 @@ class DemoArgs:
 
 
 def _demo_data_matches(data: Path, a: DemoArgs) -> bool:
-    """True when ``data`` already holds the sequence these arguments ask for (reused, not
-    regenerated); a folder from other arguments or an older default is generated anew."""
+    """True when ``data`` already holds the sequence these arguments ask for (reused); False
+    when it is absent or was generated with other arguments or another generator version (it is
+    generated anew). A folder that the generator did not make is never overwritten: ValueError."""
+    from mope.synth import GENERATOR_VERSION
+
+    if data.exists() and not data.is_dir():
+        raise ValueError(f"{data} is a file, not a folder: choose another --out")
+    if not data.exists() or not any(data.iterdir()):
+        return False
     try:
         meta = json.loads((data / "meta.json").read_text())
     except (OSError, ValueError):
-        return False
-    want = {"scenario": a.scenario, "frames": a.frames, "width": a.width, "height": a.height,
-            "seed": a.seed}
+        meta = {}
+    if not str(meta.get("generator_version", "")).startswith("mope-synth"):
+        raise ValueError(f"{data} holds data that mope synth did not generate; mope demo does not "
+                         f"overwrite it: choose another --out")
+    want = {"generator_version": GENERATOR_VERSION, "scenario": a.scenario, "frames": a.frames,
+            "width": a.width, "height": a.height, "seed": a.seed}
     return (data / "rgb.txt").is_file() and all(meta.get(k) == v for k, v in want.items())
 
 
@@ -144,7 +155,12 @@ def demo_main(argv: list[str] | None = None) -> int:
     a = tyro.cli(DemoArgs, args=argv, prog="mope demo")
     data = a.out / "data"
     t0 = time.perf_counter()
-    if not _demo_data_matches(data, a):
+    try:
+        reuse = _demo_data_matches(data, a)
+    except ValueError as e:
+        print(f"mope demo: error: {e}", file=sys.stderr)
+        return 2
+    if not reuse:
         from mope.synth import SynthConfig, generate
 
         generate(SynthConfig(out=data, scenario=a.scenario, frames=a.frames, width=a.width,

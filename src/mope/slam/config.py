@@ -25,6 +25,8 @@ from __future__ import annotations
 import copy
 import dataclasses
 import json
+import math
+import numbers
 import typing
 from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
@@ -106,7 +108,7 @@ class TrackingConfig:
     """Robust weight of a normalised residual r (IRLS): "cauchy" w = 1 / (1 + (r/k)^2), which
     redescends, so a large coherent outlier (a person entering close to the camera, not yet in
     the posterior) loses its pull on the pose; "huber" w = min(1, k/|r|) keeps a linear pull and
-    let such a region drag the pose by 10-20 cm (crowd, 320x240, seed 0)."""
+    lets such a region drag the pose by 10-20 cm (crowd, 320x240, seed 0)."""
     robust_scale: float = 2.0
     """k: scale of the robust kernel on the normalised residual. 320x240, 60 frames, mope ATE
     with 2 against 3: stop_and_go 0.20 / 0.22 cm, linger 0.19 / 0.19, static 0.18 / 0.18, crowd
@@ -130,7 +132,8 @@ class TrackingConfig:
     """Suspect: a final weighted residual above this multiple of the running median triggers a
     second alignment from the last pose (zero motion) and the better of the two is kept. Not a
     divergence on its own: the residual also rises when the scene changes (a person walks away
-    from where the map still shows them), and refusing those frames froze the map for good."""
+    from where the map still shows them), and refusing those frames froze the map for good
+    (such a frame is only kept from becoming a keyframe: ``keyframes.defer_suspect``)."""
     residual_history: int = 20
     """How many past frames the running median residual uses (every tracked frame enters it)."""
     max_lost_frames: int = 5
@@ -143,21 +146,31 @@ class TrackingConfig:
     """Ignore input depth beyond this (m)."""
 
     def __post_init__(self) -> None:
+        def real(v) -> bool:
+            return isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v)
+
+        def count(v, low: int) -> bool:
+            return isinstance(v, numbers.Integral) and not isinstance(v, bool) and v >= low
+
         def check(name: str, ok: bool, what: str) -> None:
             if not ok:
-                raise ValueError(f"TrackingConfig.{name} must be {what}, got {getattr(self, name)!r}")
+                raise ValueError(f"config: tracking.{name} must be {what}, "
+                                 f"got {getattr(self, name)!r}")
 
         check("robust_kernel", self.robust_kernel in ("cauchy", "huber"), "'cauchy' or 'huber'")
         for name in ("robust_scale", "sigma_photo", "sigma_depth", "depth_max"):
             v = getattr(self, name)
-            check(name, isinstance(v, (int, float)) and 0 < v < float("inf"), "positive and finite")
-        check("depth_weight", self.depth_weight >= 0, ">= 0")
-        check("max_residual_ratio", self.max_residual_ratio > 1, "> 1")
-        for name in ("pyramid_levels", "residual_history", "max_lost_frames"):
-            check(name, isinstance(getattr(self, name), int) and getattr(self, name) >= 1,
-                  "an int >= 1")
-        check("iterations", len(self.iterations) >= 1 and all(
-            isinstance(i, int) and i >= 0 for i in self.iterations), "a non-empty list of ints >= 0")
+            check(name, real(v) and v > 0, "a positive finite number")
+        check("depth_weight", real(self.depth_weight) and self.depth_weight >= 0, "a number >= 0")
+        check("max_residual_ratio", real(self.max_residual_ratio) and self.max_residual_ratio > 1,
+              "a number > 1")
+        for name in ("pyramid_levels", "residual_history"):
+            check(name, count(getattr(self, name), 1), "an integer >= 1")
+        check("max_lost_frames", count(self.max_lost_frames, 0),
+              "an integer >= 0 (0: the pose-jump test is always waived)")
+        its = self.iterations
+        check("iterations", isinstance(its, (tuple, list)) and len(its) >= 1
+              and all(count(i, 0) for i in its), "a non-empty sequence of integers >= 0")
 
 
 @dataclass
@@ -171,7 +184,8 @@ class KeyframeConfig:
     min_overlap: float = 0.85
     """... or the map covers (render alpha > 0.5) less than this fraction of the frame."""
     max_interval: int = 8
-    """... or at least every this many frames."""
+    """... or at least every this many tracked frames (lost frames and up to this many suspect
+    frames in a row, ``defer_suspect``, are not keyframes)."""
     window: int = 5
     """W: mapping window = the last W keyframes."""
     evidence_keyframes: int = 30
@@ -180,7 +194,11 @@ class KeyframeConfig:
     """A frame whose tracking residual stays above ``tracking.max_residual_ratio`` x the running
     median after the retry from the last pose is not made a keyframe: if its pose is wrong,
     mapping it bakes the error into the map, and a wrong pose also looks like motion, which
-    itself asks for a keyframe. The next frame that tracks normally takes its place."""
+    itself asks for a keyframe. The next frame that tracks normally takes its place. At most
+    ``max_interval`` frames in a row are deferred: a lasting scene change (a person walking away
+    from where the map still shows them) also keeps the residual high until the running median
+    follows, and the map must not wait longer than the interval for it. The suspect frame still
+    trains the uncertainty model and moves the posterior and the motion model."""
 
 
 @dataclass
@@ -393,11 +411,21 @@ def config_from_dict(d: dict, base: SlamConfig | None = None) -> SlamConfig:
     return _from_dict(SlamConfig, merged)
 
 
+# keys of earlier versions: a config file that still has one gets told what replaced it
+RENAMED_KEYS = {
+    "tracking.huber": "tracking.robust_scale (the Huber kernel is tracking.robust_kernel: huber; "
+                      "the default is now cauchy)",
+}
+
+
 def _merge(dst: dict, src: dict, prefix: str) -> None:
     for k, v in src.items():
         if k not in dst:
-            raise ValueError(f"config: unknown key {prefix}{k}; valid keys under "
-                             f"{prefix.rstrip('.') or 'the top level'}: {sorted(dst)}")
+            hint = RENAMED_KEYS.get(prefix + k)
+            raise ValueError(f"config: unknown key {prefix}{k}; "
+                             + (f"it is now {hint}" if hint else
+                                f"valid keys under {prefix.rstrip('.') or 'the top level'}: "
+                                f"{sorted(dst)}"))
         if isinstance(dst[k], dict) and isinstance(v, dict):
             _merge(dst[k], v, prefix + k + ".")
         else:

@@ -169,6 +169,7 @@ class System:
                              cfg.mapping, cfg.permanence, cfg.ablation, self.backend, cfg.seed)
         self.frames = 0
         self.lost_frames = 0
+        self.deferred_in_a_row = 0  # suspect frames in a row not made keyframes (defer_suspect)
         self.totals = {k: 0.0 for k in STAGES}
         self.cpu_ms = 0.0  # process CPU time (all threads) spent inside process(), summed
         self._sync = self.device.type == "cuda"
@@ -296,10 +297,13 @@ class System:
                 float((render.alpha[valid] > 0.5).float().mean())
             if track.lost:
                 is_kf, kf_reason = False, "lost"
-            elif track.high_residual and cfg.keyframes.defer_suspect:
+            elif track.high_residual and cfg.keyframes.defer_suspect and \
+                    self.deferred_in_a_row < cfg.keyframes.max_interval:
                 is_kf, kf_reason = False, "suspect pose (high residual)"
+                self.deferred_in_a_row += 1
             else:
                 is_kf, kf_reason = self.keyframes.is_keyframe(frame.index, pose, overlap)  # 6 kf?
+                self.deferred_in_a_row = 0
         rgb_map, depth_map = (rgb_t, depth_t) if self.hw_map == self.hw_track else \
             (_resize(rgb, self.hw_map), _resize_depth(depth, self.hw_map))
         if not first and not track.lost:                                  # train beta model

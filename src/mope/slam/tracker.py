@@ -11,7 +11,8 @@ sampled there. Residuals (normalised by sigma_I, sigma_D):
     r_D = D_r(pi(X')) - X'_z                   (only where the render is opaque)
 
 Jacobians wrt a left perturbation xi = (rho, phi) of T (geometry.py convention):
-dX'/dxi = [I, -[X']_x]. Per-pixel weights: (1 - p_t) w_t (the paper's omega~_t) x robust (Cauchy) weight x validity.
+dX'/dxi = [I, -[X']_x]. Per-pixel weights: (1 - p_t) w_t (the paper's omega~_t) x robust weight
+(``tracking.robust_kernel``, Cauchy by default) x validity.
 The tracked camera-to-world pose is T_pred_c2w @ T.
 """
 
