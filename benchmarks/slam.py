@@ -11,6 +11,13 @@ cores are, e.g. ~2x on 2 saturated cores, where any work a method adds costs wal
 the filter's share of the frame time (target <= 2 %), and peak RSS. With ``--repeat R`` each
 method runs R times, in alternating order (A B, B A, ...) so that a slow drift of the machine
 falls on both, and every number is the mean over the runs (``runs`` in the JSON holds each).
+
+With ``--seeds S1 S2 ...`` the whole comparison runs once per seed (a new synthetic sequence
+each) and a summary over the seeds follows: mean ATE of each method and the ratio of the means,
+the per-seed ratios, the ghost difference as mean +- standard deviation, and the mean per-seed
+Gaussians and time ratios. Several seeds matter: at 60 frames a seed's ATE ratio moves by
++-30 % under perturbations as small as running the person prior on every 2nd frame, so one
+seed's ratio says little (measured on seeds 0-9, stop_and_go and linger).
 """
 
 from __future__ import annotations
@@ -34,6 +41,8 @@ def main(argv=None) -> int:
     ap.add_argument("--width", type=int, default=320)
     ap.add_argument("--height", type=int, default=240)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seeds", type=int, nargs="+", default=None,
+                    help="run every seed in turn and summarise over them (overrides --seed)")
     ap.add_argument("--scenarios", nargs="+", default=["static", "stop_and_go", "linger"])
     ap.add_argument("--methods", nargs="+", default=["mope", "memoryless"])
     ap.add_argument("--out", type=Path, default=Path("bench_out/slam"))
@@ -46,20 +55,38 @@ def main(argv=None) -> int:
                     help="runs per method, in alternating order; numbers are means over runs")
     ap.add_argument("--no-progress", action="store_true")
     a = ap.parse_args(argv)
+    overrides = {k: _value(v) for k, v in (s.split("=", 1) for s in a.set)}
+    seeds = a.seeds if a.seeds else [a.seed]
+    by_seed: dict = {}
+    for seed in seeds:
+        by_seed[seed] = run_seed(a, seed, overrides, warm=not by_seed)
+        if len(seeds) > 1:
+            print(f"seed {seed}")
+        print(table(by_seed[seed]), flush=True)
+    summary = summarize(by_seed) if len(seeds) > 1 else None
+    if summary:
+        print(summary_table(summary))
+    if a.json:
+        a.json.parent.mkdir(parents=True, exist_ok=True)
+        doc = by_seed[seeds[0]] if len(seeds) == 1 else {"seeds": by_seed, "summary": summary}
+        a.json.write_text(json.dumps(doc, indent=2, default=str))
+    return 0
 
+
+def run_seed(a, seed: int, overrides: dict, warm: bool) -> dict:
+    """Both methods on every scenario of one seed -> {scenario: {method: mean + runs}}."""
     from mope.slam.api import run_slam, warm_up
     from mope.slam.config import SlamConfig, apply_overrides
     from mope.synth import SynthConfig, generate
 
-    overrides = {k: _value(v) for k, v in (s.split("=", 1) for s in a.set)}
     results: dict = {}
     for sc in a.scenarios:
-        data = a.out / f"data_{sc}_{a.width}x{a.height}_{a.frames}_s{a.seed}"
+        data = a.out / f"data_{sc}_{a.width}x{a.height}_{a.frames}_s{seed}"
         if not (data / "rgb.txt").is_file():
             generate(SynthConfig(out=data, scenario=sc, frames=a.frames, width=a.width,
-                                 height=a.height, seed=a.seed, overwrite=True,
+                                 height=a.height, seed=seed, overwrite=True,
                                  progress=not a.no_progress))
-        if a.warmup_frames > 0 and not results:  # the methods run one after the other here
+        if warm and a.warmup_frames > 0 and not results:  # the methods run one after the other
             warm_up(data, a.out / "_warmup",
                     [apply_overrides(SlamConfig(method=m), overrides) for m in a.methods],
                     a.warmup_frames)
@@ -67,15 +94,12 @@ def main(argv=None) -> int:
         for rep in range(max(1, a.repeat)):
             for method in (a.methods if rep % 2 == 0 else a.methods[::-1]):
                 cfg = apply_overrides(SlamConfig(method=method), overrides)
-                out = a.out / (f"{sc}_{method}" if a.repeat <= 1 else f"{sc}_{method}_r{rep}")
+                name = f"{sc}_{method}" if a.repeat <= 1 else f"{sc}_{method}_r{rep}"
+                out = a.out / name if len(a.seeds or []) <= 1 else a.out / f"s{seed}" / name
                 r = run_slam(data, out, cfg, progress=not a.no_progress)
                 runs[method].append({"metrics": r["metrics"], "timing": r["timing"]})
         results[sc] = {m: {**mean_runs(rs), "runs": rs} for m, rs in runs.items()}
-    print(table(results))
-    if a.json:
-        a.json.parent.mkdir(parents=True, exist_ok=True)
-        a.json.write_text(json.dumps(results, indent=2, default=str))
-    return 0
+    return results
 
 
 def mean_runs(runs: list, key: str = ""):
@@ -127,6 +151,59 @@ def table(results: dict) -> str:
                 f"  Gaussians ratio {_f(a['metrics']['num_gaussians'] / max(b['metrics']['num_gaussians'], 1))}"
                 f"  time ratio {_f(ta / tb if tb else None)}"
                 f"  CPU-time ratio {_f(ca / cb if ca and cb else None)}")
+    return "\n".join(lines)
+
+
+def summarize(by_seed: dict) -> dict:
+    """Over seeds, per scenario that every seed ran with both methods.
+
+    ``by_seed``: {seed: {scenario: {"mope"|"memoryless": {"metrics", "timing"}}}}. Returns
+    {scenario: {"seeds", "ate_cm": {method: mean}, "ate_ratio" (of the means),
+    "ate_ratio_per_seed", "ghost_diff_db": (mean, sd) or None, "gaussians_ratio",
+    "time_ratio" (means of the per-seed ratios), "mope_fps"}}. sd is the sample standard
+    deviation (0 for one seed)."""
+    from statistics import mean, stdev
+
+    runs = list(by_seed.values())
+    out: dict = {}
+    for sc in runs[0]:
+        per = [r[sc] for r in runs if sc in r and {"mope", "memoryless"} <= set(r[sc])]
+        if len(per) != len(runs):
+            continue
+        ate = {m: [p[m]["metrics"]["ate_rmse_m"] * 100 for p in per] for m in ("mope", "memoryless")}
+        ghost = [(p["mope"]["metrics"].get("ghost_psnr_db"), p["memoryless"]["metrics"].get("ghost_psnr_db"))
+                 for p in per]
+        diffs = [g - h for g, h in ghost if g is not None and h is not None]
+        total = [(p["mope"]["timing"]["ms_per_frame"]["total"],
+                  p["memoryless"]["timing"]["ms_per_frame"]["total"]) for p in per]
+        out[sc] = {
+            "seeds": list(by_seed),
+            "ate_cm": {m: mean(v) for m, v in ate.items()},
+            "ate_ratio": mean(ate["mope"]) / mean(ate["memoryless"]),
+            "ate_ratio_per_seed": [x / y for x, y in zip(ate["mope"], ate["memoryless"])],
+            "ghost_diff_db": ((mean(diffs), stdev(diffs) if len(diffs) > 1 else 0.0)
+                              if diffs else None),
+            "gaussians_ratio": mean(p["mope"]["metrics"]["num_gaussians"]
+                                    / max(p["memoryless"]["metrics"]["num_gaussians"], 1)
+                                    for p in per),
+            "time_ratio": mean(x / y for x, y in total),
+            "mope_fps": mean(1000 / x for x, _ in total),
+        }
+    return out
+
+
+def summary_table(summary: dict) -> str:
+    lines = ["summary over seeds: ATE mean (cm), ratio of the means, per-seed ratios; "
+             "ghost diff mean +- sd; per-seed means of the other ratios"]
+    for sc, s in summary.items():
+        g = s["ghost_diff_db"]
+        lines.append(
+            f"{sc:<12} n={len(s['seeds'])}  ATE {s['ate_cm']['mope']:.2f} vs "
+            f"{s['ate_cm']['memoryless']:.2f}  ratio {s['ate_ratio']:.2f} "
+            f"[{' '.join(f'{x:.2f}' for x in s['ate_ratio_per_seed'])}]  ghost diff "
+            f"{'n/a' if g is None else f'{g[0]:+.2f} +- {g[1]:.2f} dB'}  Gaussians ratio "
+            f"{s['gaussians_ratio']:.2f}  time ratio {s['time_ratio']:.2f}  mope fps "
+            f"{s['mope_fps']:.2f}")
     return "\n".join(lines)
 
 

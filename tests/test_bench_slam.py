@@ -1,0 +1,52 @@
+"""benchmarks/slam.py's summary over seeds, against values worked out by hand."""
+
+import importlib.util
+import math
+from pathlib import Path
+
+import pytest
+
+SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "slam.py"
+
+
+@pytest.fixture(scope="module")
+def slam_bench():
+    spec = importlib.util.spec_from_file_location("bench_slam", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _run(ate_m, ghost, gaussians, total_ms):
+    return {"metrics": {"ate_rmse_m": ate_m, "ghost_psnr_db": ghost, "num_gaussians": gaussians},
+            "timing": {"ms_per_frame": {"total": total_ms}}}
+
+
+def test_summary_over_seeds_is_the_ratio_of_means_with_per_seed_ratios(slam_bench):
+    by_seed = {
+        3: {"linger": {"mope": _run(0.002, 25.0, 90, 110.0), "memoryless": _run(0.004, 24.0, 100, 100.0)},
+            "static": {"mope": _run(0.001, None, 50, 100.0)}},
+        4: {"linger": {"mope": _run(0.004, 27.0, 80, 90.0), "memoryless": _run(0.004, 24.0, 100, 100.0)},
+            "static": {"mope": _run(0.001, None, 50, 100.0), "memoryless": _run(0.001, None, 50, 100.0)}},
+    }
+    s = slam_bench.summarize(by_seed)
+    assert set(s) == {"linger"}  # static lacks the baseline in seed 3: no summary for it
+    lg = s["linger"]
+    assert lg["seeds"] == [3, 4]
+    assert lg["ate_cm"] == pytest.approx({"mope": 0.3, "memoryless": 0.4})
+    assert lg["ate_ratio"] == pytest.approx(0.75)  # 0.3 / 0.4, not the mean of 0.5 and 1.0
+    assert lg["ate_ratio_per_seed"] == pytest.approx([0.5, 1.0])
+    assert lg["ghost_diff_db"] == pytest.approx((2.0, math.sqrt(2.0)))
+    assert lg["gaussians_ratio"] == pytest.approx(0.85)
+    assert lg["time_ratio"] == pytest.approx(1.0)
+    assert lg["mope_fps"] == pytest.approx((1000 / 110 + 1000 / 90) / 2)
+    text = slam_bench.summary_table(s)
+    assert "ratio 0.75 [0.50 1.00]" in text and "+2.00 +- 1.41 dB" in text
+
+
+def test_summary_without_ghost_metrics_says_so(slam_bench):
+    by_seed = {0: {"static": {"mope": _run(0.001, None, 50, 100.0),
+                              "memoryless": _run(0.002, None, 50, 100.0)}}}
+    s = slam_bench.summarize(by_seed)
+    assert s["static"]["ghost_diff_db"] is None and s["static"]["ate_ratio"] == pytest.approx(0.5)
+    assert "ghost diff n/a" in slam_bench.summary_table(s)
