@@ -197,7 +197,11 @@ class SemanticConfig:
     every: int = 1
     """Run the person prior on every this-th frame only (1 = every frame). Between runs the frame
     has no semantic evidence (no d_sem, no M_sem at insertion); with Motion Permanence the
-    posterior carries the last evidence forward, which is what makes a lower rate affordable."""
+    posterior carries the last evidence forward, which is what makes a lower rate affordable.
+    Measured with 2 (320x240, 60 frames, seeds 0-9, ``benchmarks/slam.py``): mope's time 1.03x /
+    1.01x the baseline's on stop_and_go / linger against 1.05x / 1.02x with 1, ghost PSNR +1.73 /
+    +4.78 dB against +1.72 / +4.89, ATE ratio 0.84 / 0.91 against 0.84 / 0.95 -- all within the
+    run-to-run spread, so the default stays 1."""
     prefetch_frames: int = 8
     """Compute the person prior of up to this many upcoming frames on a worker thread while a
     keyframe is mapped (``run_slam`` reads that many frames ahead; 0 = in line on each frame).
