@@ -59,7 +59,8 @@ def main(argv=None) -> int:
     seeds = a.seeds if a.seeds else [a.seed]
     by_seed: dict = {}
     for seed in seeds:
-        by_seed[seed] = run_seed(a, seed, overrides, warm=not by_seed)
+        runs_dir = a.out if len(seeds) == 1 else a.out / f"s{seed}"
+        by_seed[seed] = run_seed(a, seed, overrides, runs_dir, warm=not by_seed)
         if len(seeds) > 1:
             print(f"seed {seed}")
         print(table(by_seed[seed]), flush=True)
@@ -73,8 +74,9 @@ def main(argv=None) -> int:
     return 0
 
 
-def run_seed(a, seed: int, overrides: dict, warm: bool) -> dict:
-    """Both methods on every scenario of one seed -> {scenario: {method: mean + runs}}."""
+def run_seed(a, seed: int, overrides: dict, runs_dir: Path, warm: bool) -> dict:
+    """Both methods on every scenario of one seed (data in ``a.out``, runs in ``runs_dir``) ->
+    {scenario: {method: mean + runs}}."""
     from mope.slam.api import run_slam, warm_up
     from mope.slam.config import SlamConfig, apply_overrides
     from mope.synth import SynthConfig, generate
@@ -94,8 +96,7 @@ def run_seed(a, seed: int, overrides: dict, warm: bool) -> dict:
         for rep in range(max(1, a.repeat)):
             for method in (a.methods if rep % 2 == 0 else a.methods[::-1]):
                 cfg = apply_overrides(SlamConfig(method=method), overrides)
-                name = f"{sc}_{method}" if a.repeat <= 1 else f"{sc}_{method}_r{rep}"
-                out = a.out / name if len(a.seeds or []) <= 1 else a.out / f"s{seed}" / name
+                out = runs_dir / (f"{sc}_{method}" if a.repeat <= 1 else f"{sc}_{method}_r{rep}")
                 r = run_slam(data, out, cfg, progress=not a.no_progress)
                 runs[method].append({"metrics": r["metrics"], "timing": r["timing"]})
         results[sc] = {m: {**mean_runs(rs), "runs": rs} for m, rs in runs.items()}
