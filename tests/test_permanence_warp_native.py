@@ -1,6 +1,8 @@
 """The fused C++ warp kernel (backend="cpu") against the torch reference (backend="torch")."""
 
 import math
+import os
+import time
 import warnings
 
 import pytest
@@ -191,9 +193,10 @@ def test_bad_backend_is_a_clear_error():
         warp_log_odds(L, D, EYE, EYE, K, Dp, backend="gpu")
 
 
-def test_without_compiler_auto_falls_back_to_torch_and_cpu_explains(monkeypatch):
+def test_without_compiler_auto_falls_back_to_torch_and_cpu_explains(monkeypatch, tmp_path):
     L, D, Dp, K = _scene(6, 24, 32)
     Tp, Tc = POSES["small"]
+    monkeypatch.setenv("MOPE_CACHE", str(tmp_path))  # no finished build to import either
     monkeypatch.setattr(warp_mod, "_kernel", None)
     monkeypatch.setattr(warp_mod, "_kernel_error", None)
     monkeypatch.setattr(_native, "_modules", {})
@@ -216,6 +219,41 @@ def test_kernel_is_built_once_and_cached_on_disk():
     d = _native.build_dir(warp_mod._SOURCES, warp_mod._kernel_cflags())
     assert any(d.glob("*.so"))
     assert math.isfinite(float(mod.warp(*_kernel_args())[0].sum()))
+
+
+def test_a_lock_left_by_a_killed_process_does_not_block_loading_a_finished_build(tmp_path):
+    """torch's builder waits forever on a lock file nobody holds any more: a finished build is
+    imported without it (a fresh process, the real build copied into a fresh cache beside a
+    fresh lock; it used to hang there)."""
+    import shutil
+    import subprocess
+    import sys
+
+    warp_mod.load_kernel()
+    d = _native.build_dir(warp_mod._SOURCES, warp_mod._kernel_cflags())
+    copy = tmp_path / "torch_extensions" / d.name
+    shutil.copytree(d, copy)
+    (copy / "lock").touch()
+    code = "from mope.permanence import warp; print(warp.load_kernel().__file__)"
+    env = {**os.environ, "MOPE_CACHE": str(tmp_path)}
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert str(copy) in r.stdout  # the copy was imported, not rebuilt elsewhere
+    assert (copy / "lock").exists()  # a fresh lock is not touched: a build may hold it
+
+
+def test_only_a_stale_build_lock_is_removed(tmp_path):
+    fresh, old = tmp_path / "fresh", tmp_path / "old"
+    fresh.touch()
+    old.touch()
+    t = time.time() - _native.STALE_LOCK_S - 10
+    os.utime(old, (t, t))
+    _native._remove_stale_lock(fresh)
+    with pytest.warns(RuntimeWarning, match="left by a killed process"):
+        _native._remove_stale_lock(old)
+    _native._remove_stale_lock(tmp_path / "none")  # no lock: nothing to do
+    assert fresh.exists() and not old.exists()
 
 
 def _kernel_args():

@@ -5,15 +5,24 @@ The build directory is ``$MOPE_CACHE/torch_extensions/<hash>`` (``MOPE_CACHE`` d
 ``~/.cache/mope``) where the hash covers the sources, the torch version and the compiler flags, so
 every process (pytest included) reuses one build per kernel; torch's ``cpp_extension.load`` takes a
 file lock in that directory, so concurrent first builds do not clash.
+
+A finished build is imported directly, without torch's builder: its lock is a bare file that a
+process killed while holding it leaves behind, and every later ``load`` would wait for it forever
+(measured: a run killed while loading the kernel hung the next run with no output). The hash
+covers everything the build depends on, so a finished build in the directory is the right one.
+A lock older than ``STALE_LOCK_S`` (a build takes ~1 min) is removed before building.
 """
 
 from __future__ import annotations
 
 import functools
 import hashlib
+import importlib.util
 import os
 import shutil
 import threading
+import time
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -23,6 +32,7 @@ _lock = threading.Lock()
 _modules: dict[str, object] = {}
 
 NO_COMPILER = "{what} needs a C++ compiler: apt-get install g++ (or build-essential)"
+STALE_LOCK_S = 600.0  # a build lock older than this was left by a killed process
 
 
 @functools.lru_cache(maxsize=1)
@@ -81,13 +91,42 @@ def load_extension(name: str, sources: Sequence[Path], extra_cflags: Sequence[st
         mod = _modules.get(name)
         if mod is not None:
             return mod
-        if compiler() is None:
-            raise RuntimeError(NO_COMPILER.format(what=what or f"mope extension {name!r}"))
-        from torch.utils.cpp_extension import load  # heavy import, only when building/loading
-
         d = build_dir(sources, extra_cflags)
-        d.mkdir(parents=True, exist_ok=True)
-        mod = load(name=f"{name}_{d.name}", sources=[str(s) for s in sources],
-                   extra_cflags=list(extra_cflags), build_directory=str(d), verbose=False)
+        mod = _import_built(f"{name}_{d.name}", d)
+        if mod is None:
+            if compiler() is None:
+                raise RuntimeError(NO_COMPILER.format(what=what or f"mope extension {name!r}"))
+            from torch.utils.cpp_extension import load  # heavy import, only when building
+
+            d.mkdir(parents=True, exist_ok=True)
+            _remove_stale_lock(d / "lock")
+            mod = load(name=f"{name}_{d.name}", sources=[str(s) for s in sources],
+                       extra_cflags=list(extra_cflags), build_directory=str(d), verbose=False)
         _modules[name] = mod
         return mod
+
+
+def _import_built(module_name: str, d: Path):
+    """The finished build ``d/module_name.so`` imported as a module, or None when there is none
+    (or it does not import: then it is rebuilt)."""
+    path = d / f"{module_name}.so"
+    if not path.is_file():
+        return None
+    try:
+        spec = importlib.util.spec_from_file_location(module_name, path)
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+        return mod
+    except (ImportError, OSError):
+        return None
+
+
+def _remove_stale_lock(lock: Path) -> None:
+    try:
+        age = time.time() - lock.stat().st_mtime
+    except FileNotFoundError:
+        return
+    if age > STALE_LOCK_S:
+        warnings.warn(f"removing the build lock {lock} ({age:.0f} s old: left by a killed "
+                      f"process)", RuntimeWarning, stacklevel=3)
+        lock.unlink(missing_ok=True)
