@@ -28,13 +28,6 @@ import sys
 from pathlib import Path
 
 
-def _value(s: str):
-    try:
-        return json.loads(s)
-    except json.JSONDecodeError:
-        return s
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--frames", type=int, default=60)
@@ -55,7 +48,9 @@ def main(argv=None) -> int:
                     help="runs per method, in alternating order; numbers are means over runs")
     ap.add_argument("--no-progress", action="store_true")
     a = ap.parse_args(argv)
-    overrides = {k: _value(v) for k, v in (s.split("=", 1) for s in a.set)}
+    from mope.slam.config import parse_overrides
+
+    overrides = parse_overrides(a.set)
     seeds = a.seeds if a.seeds else [a.seed]
     by_seed: dict = {}
     for seed in seeds:

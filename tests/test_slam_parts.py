@@ -215,6 +215,20 @@ def test_config_overrides_and_unknown_key():
         apply_overrides(SlamConfig(), {"tracking.huber": 1.5})
 
 
+def test_parse_overrides_reads_json_values_and_names_a_bad_item():
+    from mope.slam.config import parse_overrides
+
+    got = parse_overrides(["mapping.iterations=10", "semantic.kind=none", "x.flag=false",
+                           "tracking.iterations=[3, 2]", "a.b=1e9", "s.t=a=b"])
+    assert got == {"mapping.iterations": 10, "semantic.kind": "none", "x.flag": False,
+                   "tracking.iterations": [3, 2], "a.b": 1e9, "s.t": "a=b"}
+    cfg = apply_overrides(SlamConfig(), parse_overrides(["mapping.densify_grad=1e9"]))
+    assert cfg.mapping.densify_grad == 1e9
+    for bad in ("mapping.iterations", "=3"):
+        with pytest.raises(ValueError, match=f"override '{bad}' is not KEY=VALUE"):
+            parse_overrides([bad])
+
+
 def test_config_roundtrip_file_and_presets(tmp_path):
     cfg = apply_overrides(SlamConfig(), {"keyframes.window": 3, "ablation.opacity_decay": False})
     d = config_to_dict(cfg)

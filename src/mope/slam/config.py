@@ -447,6 +447,22 @@ def apply_overrides(cfg: SlamConfig, overrides: dict) -> SlamConfig:
     return config_from_dict(nested, base=cfg)
 
 
+def parse_overrides(items) -> dict:
+    """``["mapping.iterations=10", "semantic.kind=none"]`` -> ``{key: value}`` for
+    ``apply_overrides``: values are JSON where they parse (numbers, true/false, lists), else
+    strings. An item without ``=`` raises a ValueError naming it."""
+    out = {}
+    for item in items:
+        key, sep, text = str(item).partition("=")
+        if not sep or not key:
+            raise ValueError(f"config: override {item!r} is not KEY=VALUE")
+        try:
+            out[key] = json.loads(text)
+        except json.JSONDecodeError:
+            out[key] = text
+    return out
+
+
 def load_config(path: Path, base: SlamConfig | None = None) -> SlamConfig:
     """Read a config FILE (.json, or .yaml/.yml when pyyaml is installed)."""
     path = Path(path)
