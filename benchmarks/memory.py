@@ -1,0 +1,190 @@
+"""Memory target of issue 5: peak RSS must not grow with sequence length beyond the map itself.
+
+    python benchmarks/memory.py [--frames 60 240 480] [--scenario static] [--method mope]
+                                [--pingpong B] [--width 320] [--height 240] [--out DIR]
+                                [--set KEY=VALUE ...] [--json OUT]
+
+Runs the system once per length, each in its own process (a process's peak RSS only grows, so
+runs cannot share one). Every frame the child samples its current RSS (/proc/self/statm) and the
+size of the state that is allowed to grow: the map (the Gaussians' parameters, 14 float32 each)
+and the keyframe store (image, depth, posterior and uncertainty at mapping resolution, plus the
+person mask). Printed per length, side by side with the shortest run: peak RSS, the state at the
+end, and the rest (RSS - state); for the longest run, the rest's slope over its second half in
+MB per 100 frames -- near 0 when nothing but the map and the keyframes grows.
+
+Working memory that scales with the map (gradients, Adam moments, the rasteriser's per-Gaussian
+buffers, the cleanup's projections into the evidence keyframes) also lands in "rest" while the
+map grows. ``--pingpong B`` separates the two: every length plays one B-frame sequence forward,
+backward, forward, ... (the same images, new timestamps), so after the first pass the camera
+only revisits what is mapped, the map stops growing, and any growth of the rest is per frame.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+GAUSSIAN_BYTES = 14 * 4  # means 3, quats 4, log-scales 3, opacity 1, colours 3 (float32)
+
+
+def keyframe_bytes(cfg, width: int, height: int) -> int:
+    """Bytes one keyframe keeps for the whole run (mope.slam.keyframes.Keyframe, features
+    aside: they are dropped when the keyframe leaves the window)."""
+    s = cfg.mapping.resolution_scale
+    px = round(width * s) * round(height * s)
+    return px * (3 + 1 + 1 + 1) * 4 + px  # rgb, depth, p, beta (float32) + m_sem (bool)
+
+
+def pingpong_index(k: int, base: int) -> int:
+    """Frame of a ``base``-frame sequence shown at position k of forward-backward play
+    (0 1 .. B-1 B-2 .. 1 0 1 ..)."""
+    if base == 1:
+        return 0
+    j = k % (2 * base - 2)
+    return j if j < base else 2 * base - 2 - j
+
+
+def write_pingpong(base: Path, out: Path, frames: int) -> Path:
+    """A TUM folder of ``frames`` frames that plays the sequence at ``base`` forward and back:
+    rgb.txt / depth.txt / groundtruth.txt name the base's files, timestamps run on at its rate."""
+    from mope.data.io import format_tum_line, read_tum_trajectory
+
+    def rows(name):
+        return [ln.split() for ln in (base / name).read_text().splitlines()
+                if ln.strip() and not ln.startswith("#")]
+
+    rgb, depth = rows("rgb.txt"), rows("depth.txt")
+    ts, poses = read_tum_trajectory(base / "groundtruth.txt")
+    n = len(rgb)
+    if len(depth) != n or len(ts) != n:
+        raise SystemExit(f"{base}: rgb.txt, depth.txt and groundtruth.txt must list the same "
+                         f"frames one to one (got {n}, {len(depth)}, {len(ts)})")
+    dt = (float(rgb[-1][0]) - float(rgb[0][0])) / max(n - 1, 1)
+    rel = Path("..") / base.name
+    out.mkdir(parents=True, exist_ok=True)
+    lists = {"rgb.txt": [], "depth.txt": [], "groundtruth.txt": []}
+    for k in range(frames):
+        i = pingpong_index(k, n)
+        t = float(rgb[0][0]) + k * dt
+        lists["rgb.txt"].append(f"{t:.6f} {rel / rgb[i][1]}")
+        lists["depth.txt"].append(f"{t:.6f} {rel / depth[i][1]}")
+        lists["groundtruth.txt"].append(format_tum_line(t, poses[i]))
+    for name, lines in lists.items():
+        (out / name).write_text("\n".join(lines) + "\n")
+    (out / "intrinsics.txt").write_text((base / "intrinsics.txt").read_text())
+    return out
+
+
+def _rss_mb() -> float:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def child(data: Path, out: Path, method: str, width: int, height: int, overrides: list) -> dict:
+    from mope.slam.api import run_slam
+    from mope.slam.config import SlamConfig, apply_overrides, parse_overrides
+
+    cfg = apply_overrides(SlamConfig(method=method), parse_overrides(overrides))
+    kf_b = keyframe_bytes(cfg, width, height)
+    samples: list[tuple[int, float, float]] = []  # (frame, rss MB, state MB)
+    kfs = 0
+
+    def on_frame(i, res):
+        nonlocal kfs
+        kfs += int(res.is_keyframe)
+        state = (res.info["num_gaussians"] * GAUSSIAN_BYTES + kfs * kf_b) / 2**20
+        samples.append((i, _rss_mb(), state))
+
+    r = run_slam(data, out, cfg, progress=False, on_frame=on_frame)
+    return {"frames": len(samples), "keyframes": kfs, "gaussians": r["metrics"]["num_gaussians"],
+            "peak_rss_mb": r["timing"]["peak_rss_mb"], "samples": samples}
+
+
+def slope_per_100(samples: list) -> float | None:
+    """Least-squares slope of RSS - state (MB per 100 frames) over the second half."""
+    import numpy as np
+
+    half = samples[len(samples) // 2:]
+    if len(half) < 2:
+        return None
+    f = np.array([s[0] for s in half], float)
+    rest = np.array([s[1] - s[2] for s in half])
+    return float(np.polyfit(f, rest, 1)[0] * 100)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--frames", type=int, nargs="+", default=[60, 240, 480])
+    ap.add_argument("--scenario", default="static")
+    ap.add_argument("--method", default="mope")
+    ap.add_argument("--width", type=int, default=320)
+    ap.add_argument("--height", type=int, default=240)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--pingpong", type=int, default=None, metavar="B",
+                    help="every length plays one B-frame sequence forward and back")
+    ap.add_argument("--out", type=Path, default=Path("bench_out/memory"))
+    ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="config overrides, e.g. mapping.densify_grad=1e9")
+    ap.add_argument("--child", nargs=2, type=Path, metavar=("DATA", "OUT"), help=argparse.SUPPRESS)
+    a = ap.parse_args(argv)
+    if a.child:
+        res = child(a.child[0], a.child[1], a.method, a.width, a.height, a.set)
+        (a.child[1] / "memory.json").write_text(json.dumps(res))
+        return 0
+
+    from mope.synth import SynthConfig, generate
+
+    def synth(n: int) -> Path:
+        data = a.out / f"data_{a.scenario}_{a.width}x{a.height}_{n}_s{a.seed}"
+        if not (data / "rgb.txt").is_file():
+            generate(SynthConfig(out=data, scenario=a.scenario, frames=n, width=a.width,
+                                 height=a.height, seed=a.seed, overwrite=True))
+        return data
+
+    results = {}
+    for n in sorted(a.frames):
+        if a.pingpong:
+            base = synth(a.pingpong)
+            data = write_pingpong(base, a.out / f"{base.name}_pingpong_{n}", n)
+        else:
+            data = synth(n)
+        out = a.out / f"run_{a.method}_{n}{'_pingpong' if a.pingpong else ''}"
+        out.mkdir(parents=True, exist_ok=True)
+        subprocess.run([sys.executable, __file__, "--child", str(data), str(out), "--method",
+                        a.method, "--width", str(a.width), "--height", str(a.height),
+                        "--set", *a.set], check=True)
+        results[n] = json.loads((out / "memory.json").read_text())
+    print(table(results))
+    if a.json:
+        a.json.parent.mkdir(parents=True, exist_ok=True)
+        a.json.write_text(json.dumps(results, indent=2))
+    return 0
+
+
+def table(results: dict) -> str:
+    """One row per length: counts, peak RSS, state and rest at the end, each against the
+    shortest run; the longest run's slope of the rest."""
+    base = results[min(results)]
+    b_rest = base["samples"][-1][1] - base["samples"][-1][2]
+    head = (f"{'frames':>6} {'kf':>4} {'Gauss':>7} {'peak RSS MB':>12} {'x short':>8} "
+            f"{'state MB':>9} {'rest MB':>8} {'rest - short':>13}")
+    lines = [head, "-" * len(head)]
+    for n, r in sorted(results.items()):
+        _, rss, state = r["samples"][-1]
+        lines.append(f"{n:>6} {r['keyframes']:>4} {r['gaussians']:>7} {r['peak_rss_mb']:>12.0f} "
+                     f"{r['peak_rss_mb'] / base['peak_rss_mb']:>8.2f} {state:>9.1f} "
+                     f"{rss - state:>8.0f} {rss - state - b_rest:>+13.0f}")
+    longest = results[max(results)]
+    s = slope_per_100(longest["samples"])
+    lines.append(f"longest run ({max(results)} frames): RSS - state over its second half "
+                 f"{'n/a' if s is None else f'{s:+.1f}'} MB per 100 frames")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,73 @@
+"""benchmarks/memory.py's accounting, against values worked out by hand."""
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "memory.py"
+
+
+@pytest.fixture(scope="module")
+def mem_bench():
+    spec = importlib.util.spec_from_file_location("bench_memory", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_keyframe_bytes_follow_the_mapping_resolution(mem_bench):
+    from mope.slam.config import SlamConfig
+
+    cfg = SlamConfig()
+    cfg.mapping.resolution_scale = 0.5
+    # 160 x 120 pixels: rgb + depth + p + beta float32 (24 B) + the bool person mask (1 B)
+    assert mem_bench.keyframe_bytes(cfg, 320, 240) == 160 * 120 * 25
+    cfg.mapping.resolution_scale = 1.0
+    assert mem_bench.keyframe_bytes(cfg, 64, 48) == 64 * 48 * 25
+
+
+def test_slope_is_that_of_rss_minus_state_over_the_second_half(mem_bench):
+    # first half: a start-up ramp that must not count; second half: rest grows 0.5 MB / frame
+    samples = [(i, 100.0 + 10 * i, 1.0) for i in range(10)]
+    samples += [(i, 300.0 + 0.5 * i + 0.25 * i, 1.0 + 0.25 * i) for i in range(10, 20)]
+    assert mem_bench.slope_per_100(samples) == pytest.approx(50.0)
+    flat = [(i, 500.0 + 2.0 * i, 2.0 * i) for i in range(40)]  # RSS grows only with the state
+    assert mem_bench.slope_per_100(flat) == pytest.approx(0.0, abs=1e-9)
+    assert mem_bench.slope_per_100([(0, 1.0, 0.0)]) is None
+
+
+def test_table_compares_each_length_with_the_shortest(mem_bench):
+    res = {
+        60: {"keyframes": 10, "gaussians": 1000, "peak_rss_mb": 800.0,
+             "samples": [(0, 700.0, 1.0), (59, 790.0, 10.0)]},
+        240: {"keyframes": 40, "gaussians": 4000, "peak_rss_mb": 880.0,
+              "samples": [(0, 700.0, 1.0), (120, 820.0, 25.0), (239, 830.0, 40.0)]},
+    }
+    text = mem_bench.table(res)
+    rows = {ln.split()[0]: ln.split() for ln in text.splitlines()[2:4]}
+    assert rows["60"][3:] == ["800", "1.00", "10.0", "780", "+0"]
+    assert rows["240"][3:] == ["880", "1.10", "40.0", "790", "+10"]
+    # second half of the 240-frame run: rest 795 at frame 120, 790 at 239 -> -4.2 MB / 100 frames
+    assert "240 frames): RSS - state over its second half -4.2 MB per 100 frames" in text
+
+
+def test_pingpong_plays_the_base_forward_and_back(mem_bench, tmp_path):
+    assert [mem_bench.pingpong_index(k, 4) for k in range(10)] == [0, 1, 2, 3, 2, 1, 0, 1, 2, 3]
+    assert [mem_bench.pingpong_index(k, 1) for k in range(3)] == [0, 0, 0]
+
+    import numpy as np
+
+    from mope.data.sequence import open_sequence
+    from mope.synth import SynthConfig, generate
+
+    base = generate(SynthConfig(out=tmp_path / "base", scenario="static", frames=3, width=32,
+                                height=24, progress=False))
+    pp = mem_bench.write_pingpong(base, tmp_path / "pp", 5)
+    b, s = open_sequence(base), open_sequence(pp)
+    assert len(s) == 5
+    ts = [s[k].timestamp for k in range(5)]
+    assert np.all(np.diff(ts) > 0)  # time runs on
+    for k, i in enumerate([0, 1, 2, 1, 0]):
+        assert np.array_equal(s[k].rgb, b[i].rgb) and np.array_equal(s[k].depth, b[i].depth)
+        assert np.allclose(s[k].pose_c2w, b[i].pose_c2w, atol=1e-6)
