@@ -1,19 +1,13 @@
 """benchmarks/memory.py's accounting, against values worked out by hand."""
 
-import importlib.util
-from pathlib import Path
-
 import pytest
 
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "memory.py"
+from _benchmarks import load_benchmark
 
 
 @pytest.fixture(scope="module")
 def mem_bench():
-    spec = importlib.util.spec_from_file_location("bench_memory", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("memory")
 
 
 def test_keyframe_bytes_follow_the_mapping_resolution(mem_bench):

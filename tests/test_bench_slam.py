@@ -1,20 +1,15 @@
 """benchmarks/slam.py's summary over seeds, against values worked out by hand."""
 
-import importlib.util
 import math
-from pathlib import Path
 
 import pytest
 
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "slam.py"
+from _benchmarks import load_benchmark
 
 
 @pytest.fixture(scope="module")
 def slam_bench():
-    spec = importlib.util.spec_from_file_location("bench_slam", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("slam")
 
 
 def _run(ate_m, ghost, gaussians, total_ms):
