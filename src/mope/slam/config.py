@@ -258,7 +258,11 @@ class MappingConfig:
     densify_max_fraction: float = 0.02
     """At most this fraction of the map is cloned/split per densification (largest gradients
     first): our loss is a per-pixel mean, so 3DGS's absolute gradient threshold alone lets the
-    map grow ~10x over a few keyframes on CPU-sized images."""
+    map grow ~10x over a few keyframes on CPU-sized images. The cap always binds: 30-55 % of the
+    Gaussians exceed ``densify_grad`` at every densification, also over views mapped before, so
+    the map grows by this fraction per densification without bound (static, played forward and
+    back 8 times: 21k inserted, 67k added by densification; ``benchmarks/memory.py --pingpong``;
+    the norm of the mean gradient instead of the mean of the norms changes nothing)."""
     densify_max_scale: float = 0.05
     """Split instead of clone above this scale (m)."""
     prune_opacity: float = 0.02
