@@ -295,6 +295,41 @@ def test_gaussian_map_ply_roundtrip(tmp_path):
         GaussianMap.from_ply(bad)
 
 
+def test_densification_adds_at_most_its_total_fraction_of_the_inserted_gaussians():
+    """densify_total_fraction bounds what densification adds over the whole run: 0.5 of 40
+    inserted is 20, so after 15 added only 5 more come, then none, however hot the gradients;
+    None leaves only max_gaussians (and the per-call fraction)."""
+    from mope.permanence import PermanenceConfig
+    from mope.slam.config import AblationConfig, MappingConfig
+    from mope.slam.mapper import Mapper
+
+    def mapper(total, max_gaussians=200_000):
+        g = GaussianMap()
+        g.add(torch.rand(40, 3), torch.full((40, 3), 0.5), torch.full((40,), 0.01), 0.9)
+        cfg = MappingConfig(densify_total_fraction=total, densify_max_fraction=1.0,
+                            max_gaussians=max_gaussians, prune_opacity=0.0)
+        m = Mapper(g, None, K, 160, 120, cfg, PermanenceConfig(), AblationConfig())
+        m.stats["inserted"] = 40
+        return m
+
+    m = mapper(0.5)
+    m.stats["densified"] = 15
+    assert m.densify_budget() == 5
+    m.densify_and_prune(torch.ones(40))
+    assert len(m.map) == 45 and m.stats["densified"] == 20 and m.densify_budget() == 0
+    m.densify_and_prune(torch.ones(45))
+    assert len(m.map) == 45
+    m.stats["inserted"] = 50  # new surface inserted: 5 more may come
+    assert m.densify_budget() == 5
+    free = mapper(None)
+    free.densify_and_prune(torch.ones(40))
+    assert len(free.map) == 80  # every hot Gaussian cloned (per-call fraction 1.0)
+    capped = mapper(None, max_gaussians=50)
+    assert capped.densify_budget() == 10
+    capped.densify_and_prune(torch.ones(40))
+    assert len(capped.map) == 50
+
+
 def test_gaussian_map_prune_and_densify():
     g = GaussianMap()
     g.add(torch.zeros(4, 3), torch.full((4, 3), 0.5), torch.tensor([0.01, 0.01, 0.2, 1.0]),

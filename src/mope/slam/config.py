@@ -260,9 +260,14 @@ class MappingConfig:
     first): our loss is a per-pixel mean, so 3DGS's absolute gradient threshold alone lets the
     map grow ~10x over a few keyframes on CPU-sized images. The cap always binds: 30-55 % of the
     Gaussians exceed ``densify_grad`` at every densification, also over views mapped before, so
-    the map grows by this fraction per densification without bound (static, played forward and
-    back 8 times: 21k inserted, 67k added by densification; ``benchmarks/memory.py --pingpong``;
-    the norm of the mean gradient instead of the mean of the norms changes nothing)."""
+    without ``densify_total_fraction`` the map grew by this fraction per densification without
+    bound (static, played forward and back 8 times: 21k inserted, 67k added by densification;
+    ``benchmarks/memory.py --pingpong``; the norm of the mean gradient instead of the mean of the
+    norms changes nothing)."""
+    densify_total_fraction: float | None = 0.5
+    """Densification adds at most this fraction of the Gaussians inserted so far, over the whole
+    run: the map's size follows the surface observed, not the number of keyframes (``None``: no
+    bound). 60-frame runs add 16-25 % and never reach it."""
     densify_max_scale: float = 0.05
     """Split instead of clone above this scale (m)."""
     prune_opacity: float = 0.02

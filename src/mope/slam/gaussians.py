@@ -126,9 +126,10 @@ class GaussianMap:
             return 0
         hot = grad_norm > grad_threshold
         budget = min(max_gaussians - N, max(1, int(max_fraction * N)))
-        if int(hot.sum()) > budget:
-            thr = torch.topk(grad_norm, budget).values[-1]
-            hot &= grad_norm >= thr
+        if int(hot.sum()) > budget:  # exactly the budget's largest (a threshold lets ties in)
+            top = torch.zeros_like(hot)
+            top[torch.topk(grad_norm, budget).indices] = True
+            hot &= top
         smax = self.log_scales.detach().exp().max(dim=1).values
         clone = hot & (smax <= split_scale)
         split = hot & (smax > split_scale)

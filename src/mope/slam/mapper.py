@@ -201,11 +201,24 @@ class Mapper:
                 n_acc = 0
         return last
 
+    def densify_budget(self) -> int:
+        """Gaussians densification may still add: ``densify_total_fraction`` of those inserted
+        so far minus those it added already, within ``max_gaussians``."""
+        cfg = self.cfg
+        room = cfg.max_gaussians - len(self.map)
+        if cfg.densify_total_fraction is None:
+            return max(room, 0)
+        left = int(cfg.densify_total_fraction * self.stats["inserted"]) - self.stats["densified"]
+        return max(min(room, left), 0)
+
     def densify_and_prune(self, grad_norm: Tensor) -> None:
         cfg = self.cfg
-        self.stats["densified"] += self.map.densify(grad_norm, cfg.densify_grad,
-                                                    cfg.densify_max_scale, cfg.max_gaussians,
-                                                    cfg.densify_max_fraction)
+        budget = self.densify_budget()
+        if budget > 0:
+            self.stats["densified"] += self.map.densify(grad_norm, cfg.densify_grad,
+                                                        cfg.densify_max_scale,
+                                                        len(self.map) + budget,
+                                                        cfg.densify_max_fraction)
         self.stats["pruned"] += self.map.prune(cfg.prune_opacity, cfg.prune_max_scale)
 
     # ------------------------------------------------------------------ (4) cleanup
