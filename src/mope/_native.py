@@ -1,4 +1,5 @@
-"""Builds (once, cached) and loads mope's small torch C++ CPU extensions.
+"""Builds (once, cached) and loads mope's small torch C++ CPU extensions; ``trim_heap`` gives the
+C heap's free pages back to the OS.
 
 Used by the rasteriser (``mope.render._cpu``) and the permanence warp (``mope.permanence.warp``).
 The build directory is ``$MOPE_CACHE/torch_extensions/<hash>`` (``MOPE_CACHE`` defaults to
@@ -130,3 +131,35 @@ def _remove_stale_lock(lock: Path) -> None:
         warnings.warn(f"removing the build lock {lock} ({age:.0f} s old: left by a killed "
                       f"process)", RuntimeWarning, stacklevel=3)
         lock.unlink(missing_ok=True)
+
+
+@functools.lru_cache(maxsize=1)
+def _malloc_trim():
+    """glibc's ``malloc_trim`` through ctypes, or None (another C library, another OS)."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        fn = libc.malloc_trim
+    except (OSError, AttributeError):
+        return None
+    fn.argtypes, fn.restype = [ctypes.c_size_t], ctypes.c_int
+    return fn
+
+
+def trim_heap() -> bool:
+    """Give the C heap's free pages back to the OS (glibc ``malloc_trim(0)``; ~9 ms on a 600 MB
+    process). Returns False where the C library has no such call.
+
+    Why: glibc serves the keyframes' and the mapping's 100 kB-1 MB tensors from its heap once
+    its dynamic mmap threshold has grown, and long-lived keyframe tensors between freed ones
+    pin pages it never returns: over a static room played 8 times (480 frames, map constant)
+    the RSS beyond map and keyframes grew +6.4 MB per 100 frames; trimming after every mapped
+    keyframe: -1.5 (flat), at 0.35 % of the frame time. Forcing mmap for every tensor instead
+    (MALLOC_MMAP_THRESHOLD_=65536) was also flat but took 2x the time."""
+    fn = _malloc_trim()
+    if fn is None:
+        return False
+    fn(0)
+    return True

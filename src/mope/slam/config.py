@@ -308,6 +308,12 @@ class SlamConfig:
     """First frame index."""
     resize: tuple[int, int] | None = None
     """Resize input images to (W, H) before use (intrinsics follow)."""
+    trim_heap_every: int = 10
+    """Every this many mapped keyframes give the C heap's free pages back to the OS (glibc only,
+    ``mope._native.trim_heap``; 0 = never): without it the RSS beyond the map and the keyframes
+    grows with the sequence (allocator fragmentation, ~6 MB per 100 frames at 320x240). Not after
+    every keyframe: the pages given back fault in again, and trimming after each one cost 7 %
+    of the frame time (stop_and_go, 60 frames, 2 runs each)."""
     eval_every: int = 5
     """Rendering metrics at every this-th frame (and at keyframes)."""
     num_overlay_frames: int = 6

@@ -19,6 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from mope._native import trim_heap
 from mope.data import DataError, Frame, Intrinsics
 from mope.permanence import (PosteriorState, measurement, semantic_evidence, tracking_weight)
 from mope.slam.config import SlamConfig, resolve
@@ -316,6 +317,9 @@ class System:
             with self.prefetch.open() if self.prefetch is not None else nullcontext():
                 map_info = self.mapper.map_keyframe(kf, self.keyframes.window(),    # 6 map
                                                     self.keyframes.evidence_set())
+            if cfg.trim_heap_every > 0 and \
+                    self.mapper.num_keyframes_mapped % cfg.trim_heap_every == 0:
+                trim_heap()  # keeps the RSS from growing with the run (allocator fragmentation)
         if self.prefetch is not None:
             self.prefetch.settle()  # a prior call in flight ends inside the timed span
         tm.lap("mapping")
