@@ -156,8 +156,9 @@ def trim_heap() -> bool:
     its dynamic mmap threshold has grown, and long-lived keyframe tensors between freed ones
     pin pages it never returns: over a static room played 8 times (480 frames, map constant)
     the RSS beyond map and keyframes grew +6.4 MB per 100 frames; trimming after every mapped
-    keyframe: -1.5 (flat), at 0.35 % of the frame time. Forcing mmap for every tensor instead
-    (MALLOC_MMAP_THRESHOLD_=65536) was also flat but took 2x the time."""
+    keyframe: -1.5 (flat), but the pages given back fault in again (7 % of the frame time), so
+    the system trims every ``SlamConfig.trim_heap_every`` keyframes. Forcing mmap for every
+    tensor instead (MALLOC_MMAP_THRESHOLD_=65536) was also flat but took 2x the time."""
     fn = _malloc_trim()
     if fn is None:
         return False
