@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -79,14 +78,10 @@ def write_pingpong(base: Path, out: Path, frames: int) -> Path:
     return out
 
 
-def _rss_mb() -> float:
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
-
-
 def child(data: Path, out: Path, method: str, width: int, height: int, overrides: list) -> dict:
     from mope.slam.api import run_slam
     from mope.slam.config import SlamConfig, apply_overrides, parse_overrides
+    from mope.slam.outputs import current_rss_mb
 
     cfg = apply_overrides(SlamConfig(method=method), parse_overrides(overrides))
     kf_b = keyframe_bytes(cfg, width, height)
@@ -97,7 +92,7 @@ def child(data: Path, out: Path, method: str, width: int, height: int, overrides
         nonlocal kfs
         kfs += int(res.is_keyframe)
         state = (res.info["num_gaussians"] * GAUSSIAN_BYTES + kfs * kf_b) / 2**20
-        samples.append((i, _rss_mb(), state))
+        samples.append((i, current_rss_mb(), state))
 
     r = run_slam(data, out, cfg, progress=False, on_frame=on_frame)
     return {"frames": len(samples), "keyframes": kfs, "gaussians": r["metrics"]["num_gaussians"],

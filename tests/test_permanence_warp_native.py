@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from mope import _native
+from mope.slam.outputs import current_rss_mb
 from mope.geometry import se3_exp
 from mope.permanence import warp as warp_mod
 from mope.permanence import warp_log_odds
@@ -256,27 +257,20 @@ def test_only_a_stale_build_lock_is_removed(tmp_path):
     assert fresh.exists() and not old.exists()
 
 
-def _rss_mb() -> float:
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
-
-
 def test_trim_heap_gives_freed_heap_pages_back(monkeypatch):
-    """30 MB of 100 kB blocks (below glibc's mmap threshold: on the heap) freed behind small
-    blocks that stay: the pages stay resident until trim_heap returns them. Without malloc_trim
-    (another C library) it says so."""
-    keep, big = [], []
-    for _ in range(300):
-        big.append(bytearray(100_000))  # zero-filled: resident
-        keep.append(bytearray(2_000))   # malloc'ed too (above pymalloc's 512 B), pins the heap
-    before = _rss_mb()
-    del big
-    freed = _rss_mb()
+    """400 blocks of 100 kB (below glibc's mmap threshold: on the heap), every other one freed:
+    the blocks kept pin the holes, so free() returns none of the ~20 MB and the pages stay
+    resident until trim_heap gives them back. Without malloc_trim (another C library) it says
+    so."""
+    blocks = [bytearray(100_000) for _ in range(400)]  # zero-filled: resident
+    before = current_rss_mb()
+    del blocks[::2]
+    freed = current_rss_mb()
     assert _native.trim_heap() is True
-    after = _rss_mb()
-    assert before - freed < 10  # free() alone kept most of the 30 MB resident
-    assert freed - after > 20, (before, freed, after)
-    assert len(keep) == 300
+    after = current_rss_mb()
+    assert before - freed < 5  # free() alone kept the holes resident
+    assert freed - after > 12, (before, freed, after)
+    assert len(blocks) == 200
     monkeypatch.setattr(_native, "_malloc_trim", lambda: None)
     assert _native.trim_heap() is False
 
