@@ -9,7 +9,8 @@ runs cannot share one). Every frame the child samples its current RSS (/proc/sel
 size of the state that is allowed to grow: the map (the Gaussians' parameters, 14 float32 each)
 and the keyframe store (image, depth, posterior and uncertainty at mapping resolution, plus the
 person mask). Printed per length, side by side with the shortest run: peak RSS, the state at the
-end, and the rest (RSS - state); for the longest run, the rest's slope over its second half in
+end, the rest (RSS - state), and the process's peak including the evaluation after the run (its
+renders for metrics.json); for the longest run, the rest's slope over its second half in
 MB per 100 frames -- near 0 when nothing but the map and the keyframes grows.
 
 Working memory that scales with the map (gradients, Adam moments, the rasteriser's per-Gaussian
@@ -23,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -81,7 +83,7 @@ def write_pingpong(base: Path, out: Path, frames: int) -> Path:
 def child(data: Path, out: Path, method: str, width: int, height: int, overrides: list) -> dict:
     from mope.slam.api import run_slam
     from mope.slam.config import SlamConfig, apply_overrides, parse_overrides
-    from mope.slam.outputs import current_rss_mb
+    from mope.slam.outputs import current_rss_mb, peak_rss_mb
 
     cfg = apply_overrides(SlamConfig(method=method), parse_overrides(overrides))
     kf_b = keyframe_bytes(cfg, width, height)
@@ -96,7 +98,8 @@ def child(data: Path, out: Path, method: str, width: int, height: int, overrides
 
     r = run_slam(data, out, cfg, progress=False, on_frame=on_frame)
     return {"frames": len(samples), "keyframes": kfs, "gaussians": r["metrics"]["num_gaussians"],
-            "peak_rss_mb": r["timing"]["peak_rss_mb"], "samples": samples}
+            "peak_rss_mb": r["timing"]["peak_rss_mb"], "peak_rss_eval_mb": peak_rss_mb(),
+            "samples": samples}
 
 
 def slope_per_100(samples: list) -> float | None:
@@ -162,18 +165,20 @@ def main(argv=None) -> int:
 
 
 def table(results: dict) -> str:
-    """One row per length: counts, peak RSS, state and rest at the end, each against the
-    shortest run; the longest run's slope of the rest."""
+    """One row per length: counts, peak RSS (of the run, timing.json's), state and rest at the
+    end, each against the shortest run, and the process's peak with the evaluation after the
+    run (metrics.json's renders); the longest run's slope of the rest."""
     base = results[min(results)]
     b_rest = base["samples"][-1][1] - base["samples"][-1][2]
     head = (f"{'frames':>6} {'kf':>4} {'Gauss':>7} {'peak RSS MB':>12} {'x short':>8} "
-            f"{'state MB':>9} {'rest MB':>8} {'rest - short':>13}")
+            f"{'state MB':>9} {'rest MB':>8} {'rest - short':>13} {'with eval MB':>13}")
     lines = [head, "-" * len(head)]
     for n, r in sorted(results.items()):
         _, rss, state = r["samples"][-1]
         lines.append(f"{n:>6} {r['keyframes']:>4} {r['gaussians']:>7} {r['peak_rss_mb']:>12.0f} "
                      f"{r['peak_rss_mb'] / base['peak_rss_mb']:>8.2f} {state:>9.1f} "
-                     f"{rss - state:>8.0f} {rss - state - b_rest:>+13.0f}")
+                     f"{rss - state:>8.0f} {rss - state - b_rest:>+13.0f} "
+                     f"{r.get('peak_rss_eval_mb', math.nan):>13.0f}")
     longest = results[max(results)]
     s = slope_per_100(longest["samples"])
     lines.append(f"longest run ({max(results)} frames): RSS - state over its second half "

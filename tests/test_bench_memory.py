@@ -33,15 +33,15 @@ def test_slope_is_that_of_rss_minus_state_over_the_second_half(mem_bench):
 
 def test_table_compares_each_length_with_the_shortest(mem_bench):
     res = {
-        60: {"keyframes": 10, "gaussians": 1000, "peak_rss_mb": 800.0,
+        60: {"keyframes": 10, "gaussians": 1000, "peak_rss_mb": 800.0, "peak_rss_eval_mb": 805.0,
              "samples": [(0, 700.0, 1.0), (59, 790.0, 10.0)]},
-        240: {"keyframes": 40, "gaussians": 4000, "peak_rss_mb": 880.0,
+        240: {"keyframes": 40, "gaussians": 4000, "peak_rss_mb": 880.0, "peak_rss_eval_mb": 890.4,
               "samples": [(0, 700.0, 1.0), (120, 820.0, 25.0), (239, 830.0, 40.0)]},
     }
     text = mem_bench.table(res)
     rows = {ln.split()[0]: ln.split() for ln in text.splitlines()[2:4]}
-    assert rows["60"][3:] == ["800", "1.00", "10.0", "780", "+0"]
-    assert rows["240"][3:] == ["880", "1.10", "40.0", "790", "+10"]
+    assert rows["60"][3:] == ["800", "1.00", "10.0", "780", "+0", "805"]
+    assert rows["240"][3:] == ["880", "1.10", "40.0", "790", "+10", "890"]
     # second half of the 240-frame run: rest 795 at frame 120, 790 at 239 -> -4.2 MB / 100 frames
     assert "240 frames): RSS - state over its second half -4.2 MB per 100 frames" in text
 

@@ -484,3 +484,58 @@ def test_demo_prints_the_table_and_regenerates_data_made_with_other_arguments(tm
     assert demo_main(["--out", str(mine), "--no-progress"]) == 2
     assert "did not generate" in capsys.readouterr().err
     assert (mine / "data" / "rgb.txt").read_text() == "# my own sequence\n" and made[1:] == []
+
+
+def test_metrics_stream_frame_by_frame_and_equal_the_list_forms(dynamic_seq, tmp_path):
+    """compute_metrics evaluates one frame at a time (its memory must not grow with the
+    sequence); its numbers must equal the list forms of mope.eval on the same renders."""
+    from types import SimpleNamespace
+
+    from mope import eval as ev
+    from mope.data.sequence import open_sequence
+    from mope.slam.outputs import compute_metrics
+
+    seq = open_sequence(dynamic_seq)
+    n = len(seq)
+    frames = [seq[i] for i in range(n)]
+    rng = np.random.default_rng(0)
+    # a render per frame: its clean background plus noise that differs per frame, so every
+    # metric depends on which frame was rendered for which position
+    renders = [np.clip(f.extras["background_rgb"] + rng.normal(0, 0.02 * (1 + i), f.rgb.shape),
+                       0, 1).astype(np.float32) for i, f in enumerate(frames)]
+    by_pose = {f.pose_c2w.tobytes(): r for f, r in zip(frames, renders)}
+
+    class Keyframes(list):  # the store: len() and .keyframes
+        keyframes = property(lambda self: list(self))
+
+    class FakeSystem:
+        map = [None] * 5
+        lost_frames = 0
+        mapper = SimpleNamespace(stats={})
+        keyframes = Keyframes([SimpleNamespace(index=4)])
+
+        def render(self, pose):
+            return SimpleNamespace(color=torch.from_numpy(by_pose[np.asarray(pose).tobytes()]))
+
+    system = FakeSystem()
+    est = {i: f.pose_c2w for i, f in enumerate(frames)}
+    ts = {i: f.timestamp for i, f in enumerate(frames)}
+    (tmp_path / "images").mkdir()
+    cfg = apply_overrides(SlamConfig(), {"eval_every": 3})
+    m = compute_metrics(system, seq, est, ts, dict(est), tmp_path, cfg, [0, n - 1])
+    pos = sorted({0, 3, 6, 4, n - 1})
+    assert m["render_frames"] == len(pos)
+    R = [renders[i] for i in pos]
+    F = [frames[i] for i in pos]
+    masks = [np.asarray(f.dynamic_mask, bool) for f in F]
+    covered = ev.ever_covered_masks([f.extras["background_depth"] for f in F],
+                                    [f.pose_c2w for f in F], masks, seq.intrinsics.K)
+    exp_ghost = ev.ghost_metrics(R, [f.extras["background_rgb"] for f in F], covered)
+    exp_bg = ev.background_metrics(R, [f.rgb for f in F], masks)
+    assert exp_ghost["ghost_pixels"] > 0
+    for k in ("ghost_psnr_db", "ghost_mae", "ghost_pixels"):
+        assert m[k] == pytest.approx(exp_ghost[k], rel=1e-12), k
+    for k in ("bg_psnr_db", "bg_mae", "tail_bg_psnr_db", "tail_bg_mae"):
+        assert m[k] == pytest.approx(exp_bg[k], rel=1e-12), k
+    assert m["psnr_db"] == pytest.approx(np.mean([ev.psnr(r, f.rgb) for r, f in zip(R, F)]))
+    assert (tmp_path / "images" / f"render_{n - 1:05d}.png").is_file()

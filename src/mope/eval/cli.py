@@ -135,7 +135,7 @@ def evaluate_image_dirs(render_dir: Path, gt_dir: Path, mask_dir: Path | None = 
     images present in both folders (matched by file name, processed in name order)."""
     from tqdm import tqdm
 
-    from mope.eval.image import background_metrics, mae_8bit, psnr, ssim
+    from mope.eval.image import BackgroundMetrics, mae_8bit, psnr, ssim
     from mope.eval.lpips import load_lpips, lpips
 
     for d in (render_dir, gt_dir) + ((mask_dir,) if mask_dir else ()):
@@ -149,7 +149,7 @@ def evaluate_image_dirs(render_dir: Path, gt_dir: Path, mask_dir: Path | None = 
                         f"({len(renders)} images) and {gt_dir} ({len(gts)} images)")
     model, lpips_reason = load_lpips()
     rows = []
-    rs, gs, ms = [], [], []
+    bg = BackgroundMetrics() if mask_dir is not None else None
     for name in tqdm(names, desc="image metrics", unit="img"):
         r, g = _read_image(renders[name]), _read_image(gts[name])
         if r.shape != g.shape:
@@ -165,9 +165,7 @@ def evaluate_image_dirs(render_dir: Path, gt_dir: Path, mask_dir: Path | None = 
             m = _read_mask(mp)
             if m.shape != r.shape[:2]:
                 raise DataError(f"{mp}: mask shape {m.shape} != image shape {r.shape[:2]}")
-            rs.append(r)
-            gs.append(g)
-            ms.append(m)
+            bg.add(r, g, m)
     out = {"images": len(rows),
            "psnr_db": float(np.mean([x["psnr_db"] for x in rows])),
            "ssim": float(np.mean([x["ssim"] for x in rows])),
@@ -176,7 +174,7 @@ def evaluate_image_dirs(render_dir: Path, gt_dir: Path, mask_dir: Path | None = 
     if model is None:
         out["lpips_unavailable"] = lpips_reason
     if mask_dir is not None:
-        out.update(background_metrics(rs, gs, ms, tail_fraction=tail_fraction))
+        out.update(bg.result(tail_fraction))
     out["per_image"] = rows
     return out
 

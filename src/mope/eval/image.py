@@ -169,74 +169,114 @@ def tail_start(n: int, tail_fraction: float) -> int:
     return n - max(1, math.ceil(tail_fraction * n - 1e-9))
 
 
-def background_metrics(renders: Sequence, gts: Sequence, dynamic_masks: Sequence,
-                       tail_fraction: float = 0.25) -> dict[str, Any]:
-    """Background-only PSNR and 8-bit MAE, as in the paper's iphone_wandering table.
+class BackgroundMetrics:
+    """Background-only PSNR and 8-bit MAE, as in the paper's iphone_wandering table, one frame at
+    a time (a long sequence is never held in memory; :func:`background_metrics` is the list form).
 
     Per frame, the background is the pixels that are not dynamic in that frame; PSNR and MAE are
     computed there and averaged over frames (frames whose every pixel is dynamic are skipped and
     counted in ``bg_frames_skipped``). The tail variants average only over the last
-    ``tail_fraction`` of the frames (``ceil(tail_fraction * n)``, at least one).
-
-    renders, gts: lists of (H, W, 3) in [0, 1]; dynamic_masks: list of (H, W) bool (True = dynamic).
-    Returns ``{bg_psnr_db, bg_mae, tail_bg_psnr_db, tail_bg_mae, frames, tail_frames,
-    bg_frames_skipped}`` (None where no frame had background).
+    ``tail_fraction`` of the frames added (``ceil(tail_fraction * n)``, at least one).
     """
-    n = _check_lists(renders=renders, gts=gts, dynamic_masks=dynamic_masks)
-    t0 = tail_start(n, tail_fraction)
-    per: list[tuple[int, float, float]] = []
-    for i, (r, g, d) in enumerate(zip(renders, gts, dynamic_masks)):
-        dm = _mask(d, tuple(np.shape(r)[:2]), f"dynamic_masks[{i}]", "cpu")
+
+    def __init__(self) -> None:
+        self.frames = 0
+        self._per: list[tuple[int, float, float]] = []  # (frame position, PSNR, MAE)
+
+    def add(self, render: Any, gt: Any, dynamic_mask: Any) -> None:
+        """render, gt: (H, W, 3) in [0, 1]; dynamic_mask: (H, W) bool (True = dynamic)."""
+        i = self.frames
+        dm = _mask(dynamic_mask, tuple(np.shape(render)[:2]), f"dynamic_masks[{i}]", "cpu")
+        self.frames += 1
         bg = ~dm
-        if not bool(bg.any()):
-            continue
-        per.append((i, psnr(r, g, bg), mae_8bit(r, g, bg)))
+        if bool(bg.any()):
+            self._per.append((i, psnr(render, gt, bg), mae_8bit(render, gt, bg)))
 
-    def mean(vals: list[float]) -> float | None:
-        return float(np.mean(vals)) if vals else None
+    def result(self, tail_fraction: float = 0.25) -> dict[str, Any]:
+        """``{bg_psnr_db, bg_mae, tail_bg_psnr_db, tail_bg_mae, frames, tail_frames,
+        bg_frames_skipped}`` (None where no frame had background)."""
+        if self.frames == 0:
+            raise ValueError("no frames given (renders, gts, dynamic_masks are empty)")
+        n, per = self.frames, self._per
+        t0 = tail_start(n, tail_fraction)
 
-    tail = [x for x in per if x[0] >= t0]
-    return {"bg_psnr_db": mean([x[1] for x in per]), "bg_mae": mean([x[2] for x in per]),
-            "tail_bg_psnr_db": mean([x[1] for x in tail]), "tail_bg_mae": mean([x[2] for x in tail]),
-            "frames": n, "tail_frames": n - t0, "bg_frames_skipped": n - len(per)}
+        def mean(vals: list[float]) -> float | None:
+            return float(np.mean(vals)) if vals else None
+
+        tail = [x for x in per if x[0] >= t0]
+        return {"bg_psnr_db": mean([x[1] for x in per]), "bg_mae": mean([x[2] for x in per]),
+                "tail_bg_psnr_db": mean([x[1] for x in tail]),
+                "tail_bg_mae": mean([x[2] for x in tail]),
+                "frames": n, "tail_frames": n - t0, "bg_frames_skipped": n - len(per)}
+
+
+def background_metrics(renders: Sequence, gts: Sequence, dynamic_masks: Sequence,
+                       tail_fraction: float = 0.25) -> dict[str, Any]:
+    """:class:`BackgroundMetrics` over lists: renders, gts of (H, W, 3) in [0, 1];
+    dynamic_masks of (H, W) bool (True = dynamic)."""
+    _check_lists(renders=renders, gts=gts, dynamic_masks=dynamic_masks)
+    tail_start(len(renders), tail_fraction)  # a bad fraction fails before any work
+    acc = BackgroundMetrics()
+    for r, g, d in zip(renders, gts, dynamic_masks):
+        acc.add(r, g, d)
+    return acc.result(tail_fraction)
+
+
+class GhostMetrics:
+    """Ghosting (DESIGN.md section 6), one frame at a time: the final map rendered at the true
+    poses against the clean static background, only on pixels whose static surface was covered
+    by a dynamic object at some time (see :class:`CoveredSurface`).
+
+    The pixels of all frames are pooled: PSNR from the MSE over every selected pixel and channel,
+    MAE on 8-bit values likewise (so frames with few such pixels weigh little).
+    """
+
+    def __init__(self) -> None:
+        self.frames = 0
+        self._se = 0.0
+        self._ae = 0.0
+        self._count = 0  # pixels
+        self._channels = None
+
+    def add(self, render: Any, clean_background: Any, ever_dynamic_mask: Any) -> None:
+        """render, clean_background: (H, W, 3) in [0, 1]; ever_dynamic_mask: (H, W) bool."""
+        i = self.frames
+        p, g = _image(render, f"renders[{i}]"), _image(clean_background, f"clean_backgrounds[{i}]")
+        if p.shape != g.shape:
+            raise ValueError(f"renders[{i}] shape {tuple(p.shape)} != clean_backgrounds[{i}] "
+                             f"shape {tuple(g.shape)}")
+        mm = _mask(ever_dynamic_mask, tuple(p.shape[:2]), f"ever_dynamic_masks[{i}]", p.device)
+        self.frames += 1
+        if self._channels is None:
+            self._channels = int(p.shape[-1])
+        k = int(mm.sum())
+        if k == 0:
+            return
+        g = g.to(p.device)
+        self._se += float(((p - g) ** 2)[mm].sum())
+        self._ae += float((torch.round(p * 255) - torch.round(g * 255)).abs()[mm].sum())
+        self._count += k
+
+    def result(self) -> dict[str, Any]:
+        """``{ghost_psnr_db, ghost_mae, ghost_pixels}``; the first two are None when no pixel
+        was ever covered."""
+        if self._count == 0:
+            return {"ghost_psnr_db": None, "ghost_mae": None, "ghost_pixels": 0}
+        mse = self._se / (self._count * self._channels)
+        return {"ghost_psnr_db": math.inf if mse == 0 else -10.0 * math.log10(mse),
+                "ghost_mae": self._ae / (self._count * self._channels), "ghost_pixels": self._count}
 
 
 def ghost_metrics(renders: Sequence, clean_backgrounds: Sequence,
                   ever_dynamic_masks: Sequence) -> dict[str, Any]:
-    """Ghosting (DESIGN.md section 6): the final map rendered at the true poses against the clean
-    static background, only on pixels whose static surface was covered by a dynamic object at some
-    time (see :func:`ever_covered_masks`).
-
-    The pixels of all frames are pooled: PSNR from the MSE over every selected pixel and channel,
-    MAE on 8-bit values likewise (so frames with few such pixels weigh little).
-    renders, clean_backgrounds: lists of (H, W, 3) in [0, 1]; ever_dynamic_masks: (H, W) bool.
-    Returns ``{ghost_psnr_db, ghost_mae, ghost_pixels}``; the first two are None when no pixel
-    was ever covered.
-    """
+    """:class:`GhostMetrics` over lists: renders, clean_backgrounds of (H, W, 3) in [0, 1];
+    ever_dynamic_masks of (H, W) bool."""
     _check_lists(renders=renders, clean_backgrounds=clean_backgrounds,
                  ever_dynamic_masks=ever_dynamic_masks)
-    se = 0.0
-    ae = 0.0
-    count = 0  # pixels
-    for i, (r, b, m) in enumerate(zip(renders, clean_backgrounds, ever_dynamic_masks)):
-        p, g = _image(r, f"renders[{i}]"), _image(b, f"clean_backgrounds[{i}]")
-        if p.shape != g.shape:
-            raise ValueError(f"renders[{i}] shape {tuple(p.shape)} != clean_backgrounds[{i}] "
-                             f"shape {tuple(g.shape)}")
-        mm = _mask(m, tuple(p.shape[:2]), f"ever_dynamic_masks[{i}]", p.device)
-        k = int(mm.sum())
-        if k == 0:
-            continue
-        g = g.to(p.device)
-        se += float(((p - g) ** 2)[mm].sum())
-        ae += float((torch.round(p * 255) - torch.round(g * 255)).abs()[mm].sum())
-        count += k
-    if count == 0:
-        return {"ghost_psnr_db": None, "ghost_mae": None, "ghost_pixels": 0}
-    channels = int(_image(renders[0], "renders[0]").shape[-1])
-    mse = se / (count * channels)
-    return {"ghost_psnr_db": math.inf if mse == 0 else -10.0 * math.log10(mse),
-            "ghost_mae": ae / (count * channels), "ghost_pixels": count}
+    acc = GhostMetrics()
+    for r, b, m in zip(renders, clean_backgrounds, ever_dynamic_masks):
+        acc.add(r, b, m)
+    return acc.result()
 
 
 def _world_points(depth: np.ndarray, pose_c2w: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -250,51 +290,77 @@ def _world_points(depth: np.ndarray, pose_c2w: np.ndarray, K: np.ndarray) -> np.
     return pc @ pose_c2w[:3, :3].T + pose_c2w[:3, 3]
 
 
-def ever_covered_masks(background_depths: Sequence, poses_c2w: Sequence, dynamic_masks: Sequence,
-                       K: Any, voxel: float = 0.02) -> list[np.ndarray]:
-    """Per frame, the pixels whose static surface point was covered by a dynamic object at some time.
+class CoveredSurface:
+    """The static surface that a dynamic object covered at some time, as a set of voxels; built
+    in one pass over the frames (:meth:`add`), read per frame in a second (:meth:`mask`), so a
+    long sequence is never held in memory (:func:`ever_covered_masks` is the list form).
 
     Every frame's static background (background depth, metres, 0 = none, + camera-to-world pose)
     is back-projected; the points under that frame's dynamic mask are hashed into voxels of edge
-    ``voxel`` metres; the union over all frames is the covered surface. A pixel of frame i is
-    returned True when its own background point falls in a covered voxel, so ``voxel`` is the
-    spatial tolerance of the transfer between views.
+    ``voxel`` metres; the union over all frames is the covered surface. A pixel of a frame is
+    covered when its own background point falls in a covered voxel, so ``voxel`` is the spatial
+    tolerance of the transfer between views. K: (3, 3) intrinsics of the frames.
+    """
+
+    def __init__(self, K: Any, voxel: float = 0.02) -> None:
+        if not (math.isfinite(voxel) and voxel > 0):
+            raise ValueError(f"voxel must be a positive size in metres, got {voxel!r}")
+        self.K = np.asarray(K, dtype=np.float64)
+        if self.K.shape != (3, 3):
+            raise ValueError(f"K must be (3, 3), got {self.K.shape}")
+        self.voxel = float(voxel)
+        self.frames = 0
+        self._keys = np.zeros(0, np.int64)  # sorted unique covered voxel keys
+
+    def _voxel_keys(self, background_depth: Any, pose_c2w: Any, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """(H, W) valid-depth mask and the int64 voxel key of each valid pixel's point."""
+        d = np.asarray(background_depth, dtype=np.float64)
+        T = np.asarray(pose_c2w, dtype=np.float64)
+        if d.ndim != 2:
+            raise ValueError(f"background_depths[{i}]: expected (H, W), got {d.shape}")
+        if T.shape != (4, 4) or not np.isfinite(T).all():
+            raise ValueError(f"poses_c2w[{i}]: expected a finite (4, 4) pose, got shape {T.shape}")
+        valid = np.isfinite(d) & (d > 0)
+        ijk = np.floor(_world_points(np.where(valid, d, 0.0), T, self.K)[valid]
+                       / self.voxel).astype(np.int64)
+        if len(ijk) and np.abs(ijk).max() >= (1 << 20):
+            raise ValueError(f"frame {i}: background points lie over 2^20 voxels from the origin; "
+                             f"use a larger voxel than {self.voxel} m")
+        # pack the three voxel indices into one int64 (21 bits each: +-10^6 voxels per axis)
+        key = ((ijk[:, 0] + (1 << 20)) << 42) | ((ijk[:, 1] + (1 << 20)) << 21) | (ijk[:, 2] + (1 << 20))
+        return valid, key
+
+    def add(self, background_depth: Any, pose_c2w: Any, dynamic_mask: Any) -> None:
+        """Pass 1, once per frame: (H, W) depth, (4, 4) pose, (H, W) bool dynamic mask."""
+        i = self.frames
+        m = np.asarray(dynamic_mask).astype(bool)
+        if m.shape != np.shape(background_depth):
+            raise ValueError(f"dynamic_masks[{i}] shape {m.shape} != background_depths[{i}] "
+                             f"{np.shape(background_depth)}")
+        valid, key = self._voxel_keys(background_depth, pose_c2w, i)
+        self.frames += 1
+        self._keys = np.union1d(self._keys, key[m[valid]])
+
+    def mask(self, background_depth: Any, pose_c2w: Any, i: int = 0) -> np.ndarray:
+        """Pass 2: (H, W) bool, True where this view's background point is on the covered
+        surface (``i`` names the frame in errors)."""
+        valid, key = self._voxel_keys(background_depth, pose_c2w, i)
+        out = np.zeros(valid.shape, dtype=bool)
+        out[valid] = np.isin(key, self._keys)
+        return out
+
+
+def ever_covered_masks(background_depths: Sequence, poses_c2w: Sequence, dynamic_masks: Sequence,
+                       K: Any, voxel: float = 0.02) -> list[np.ndarray]:
+    """Per frame, the pixels whose static surface point was covered by a dynamic object at some
+    time (:class:`CoveredSurface` over lists).
 
     background_depths: list of (H, W) float; poses_c2w: list of (4, 4); dynamic_masks: list of
     (H, W) bool; K: (3, 3). Returns a list of (H, W) bool.
     """
-    n = _check_lists(background_depths=background_depths, poses_c2w=poses_c2w,
-                     dynamic_masks=dynamic_masks)
-    if not (math.isfinite(voxel) and voxel > 0):
-        raise ValueError(f"voxel must be a positive size in metres, got {voxel!r}")
-    K = np.asarray(K, dtype=np.float64)
-    if K.shape != (3, 3):
-        raise ValueError(f"K must be (3, 3), got {K.shape}")
-    keys_per_frame: list[tuple[np.ndarray, np.ndarray]] = []  # (valid mask, int64 voxel keys)
-    covered: list[np.ndarray] = []
-    for i in range(n):
-        d = np.asarray(background_depths[i], dtype=np.float64)
-        T = np.asarray(poses_c2w[i], dtype=np.float64)
-        m = np.asarray(dynamic_masks[i]).astype(bool)
-        if d.ndim != 2:
-            raise ValueError(f"background_depths[{i}]: expected (H, W), got {d.shape}")
-        if m.shape != d.shape:
-            raise ValueError(f"dynamic_masks[{i}] shape {m.shape} != background_depths[{i}] {d.shape}")
-        if T.shape != (4, 4) or not np.isfinite(T).all():
-            raise ValueError(f"poses_c2w[{i}]: expected a finite (4, 4) pose, got shape {T.shape}")
-        valid = np.isfinite(d) & (d > 0)
-        ijk = np.floor(_world_points(np.where(valid, d, 0.0), T, K)[valid] / voxel).astype(np.int64)
-        if len(ijk) and np.abs(ijk).max() >= (1 << 20):
-            raise ValueError(f"frame {i}: background points lie over 2^20 voxels from the origin; "
-                             f"use a larger voxel than {voxel} m")
-        # pack the three voxel indices into one int64 (21 bits each: +-10^6 voxels per axis)
-        key = ((ijk[:, 0] + (1 << 20)) << 42) | ((ijk[:, 1] + (1 << 20)) << 21) | (ijk[:, 2] + (1 << 20))
-        keys_per_frame.append((valid, key))
-        covered.append(key[m[valid]])
-    cov = np.unique(np.concatenate(covered)) if covered else np.zeros(0, np.int64)
-    out = []
-    for valid, key in keys_per_frame:
-        mk = np.zeros(valid.shape, dtype=bool)
-        mk[valid] = np.isin(key, cov, assume_unique=False)
-        out.append(mk)
-    return out
+    _check_lists(background_depths=background_depths, poses_c2w=poses_c2w,
+                 dynamic_masks=dynamic_masks)
+    surface = CoveredSurface(K, voxel)
+    for d, T, m in zip(background_depths, poses_c2w, dynamic_masks):
+        surface.add(d, T, m)
+    return [surface.mask(d, T, i) for i, (d, T) in enumerate(zip(background_depths, poses_c2w))]

@@ -167,18 +167,21 @@ def compute_metrics(system, seq, est: dict[int, np.ndarray], timestamps: dict[in
     else:
         m["ate_error"] = "no ground truth" if not gt else "fewer than 3 poses"
 
-    # rendering metrics at every eval_every-th frame and the keyframes, at the estimated poses
+    # rendering metrics at every eval_every-th frame and the keyframes, at the estimated poses;
+    # one frame at a time (two passes when the ghost metric needs the covered surface first), so
+    # the memory of evaluation does not grow with the sequence
     kf_idx = {k.index for k in system.keyframes.keyframes}
     positions = sorted(set(range(0, len(est), max(cfg.eval_every, 1))) | (kf_idx & set(est))
                        | (set(sample_frames) & set(est)))
-    renders, images, masks, bgs, bg_depths, gt_poses = [], [], [], [], [], []
+    surface = _covered_surface(seq, positions) if positions else None
+    bg = ev.BackgroundMetrics()
+    ghost = ev.GhostMetrics()
+    have_masks = bool(positions)
     psnrs, ssims, lpipss = [], [], []
     lpips_reason = None
     for i in positions:
         fr = seq[i]
         r = system.render(est[i]).color.clamp(0, 1).cpu().numpy()
-        renders.append(r)
-        images.append(fr.rgb)
         psnrs.append(ev.psnr(r, fr.rgb))
         ssims.append(ev.ssim(r, fr.rgb))
         if lpips_reason is None:
@@ -187,11 +190,12 @@ def compute_metrics(system, seq, est: dict[int, np.ndarray], timestamps: dict[in
                 lpips_reason = reason
             else:
                 lpipss.append(val)
-        masks.append(fr.dynamic_mask)
-        ex = fr.extras or {}
-        bgs.append(ex.get("background_rgb"))
-        bg_depths.append(ex.get("background_depth"))
-        gt_poses.append(fr.pose_c2w)
+        have_masks = have_masks and fr.dynamic_mask is not None
+        if have_masks:
+            bg.add(r, fr.rgb, np.asarray(fr.dynamic_mask, bool))
+        if surface is not None:
+            ex = fr.extras
+            ghost.add(r, ex["background_rgb"], surface.mask(ex["background_depth"], fr.pose_c2w, i))
         if i in sample_frames:
             write_side_by_side(out / "images", i, r, fr.rgb)
     m["psnr_db"] = float(np.mean(psnrs)) if psnrs else None
@@ -203,19 +207,30 @@ def compute_metrics(system, seq, est: dict[int, np.ndarray], timestamps: dict[in
     for key in ("bg_psnr_db", "bg_mae", "tail_bg_psnr_db", "tail_bg_mae", "ghost_psnr_db",
                 "ghost_mae"):
         m.setdefault(key, None)
-    if renders and all(x is not None for x in masks):
-        bm = ev.background_metrics(renders, images, [np.asarray(x, bool) for x in masks])
+    if have_masks:
+        bm = bg.result()
         m.update({k: bm[k] for k in ("bg_psnr_db", "bg_mae", "tail_bg_psnr_db", "tail_bg_mae")})
     else:
         m["bg_unavailable"] = "the data has no dynamic masks"
-    have_ghost = renders and all(x is not None for x in bgs) and \
-        all(x is not None for x in bg_depths) and all(x is not None for x in gt_poses) and \
-        all(x is not None for x in masks)
-    if have_ghost:
-        covered = ev.ever_covered_masks(bg_depths, gt_poses, [np.asarray(x, bool) for x in masks],
-                                        seq.intrinsics.K)
-        gm = ev.ghost_metrics(renders, bgs, covered)
-        m.update(gm)
+    if surface is not None:
+        m.update(ghost.result())
     else:
         m["ghost_unavailable"] = "the data has no clean background / masks / ground truth"
     return m
+
+
+def _covered_surface(seq, positions: list[int]):
+    """Pass 1 of the ghost metric: the surface the dynamic objects covered over the evaluated
+    frames (mope.eval.CoveredSurface), or None when a frame lacks what the metric needs (a clean
+    background image and depth, a dynamic mask, a ground-truth pose)."""
+    from mope import eval as ev
+
+    surface = ev.CoveredSurface(seq.intrinsics.K)
+    for i in positions:
+        fr = seq[i]
+        ex = fr.extras or {}
+        if fr.dynamic_mask is None or fr.pose_c2w is None or \
+                ex.get("background_rgb") is None or ex.get("background_depth") is None:
+            return None
+        surface.add(ex["background_depth"], fr.pose_c2w, np.asarray(fr.dynamic_mask, bool))
+    return surface
