@@ -125,3 +125,45 @@ def test_an_unclosed_prefetch_does_not_hang_the_interpreter_at_exit():
             "print('ok')\n")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr[-2000:]
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread niceness is Linux's")
+def test_the_worker_and_the_threads_a_prior_starts_run_at_lower_priority():
+    import os
+
+    from mope.slam.prefetch import lower_priority, thread_ids
+
+    base = os.getpriority(os.PRIO_PROCESS, 0)
+    seen = {}
+
+    class NicePrior(Recorder):
+        def person_probability(self, rgb, frame_index=None, name=None):
+            seen[frame_index] = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+            return super().person_probability(rgb, frame_index, name)
+
+    pf = PriorPrefetch(NicePrior(), nice=7)
+    pf.submit(1, _frame(1))
+    with pf.open():
+        deadline = time.time() + 10
+        while 1 not in seen and time.time() < deadline:
+            time.sleep(0.01)
+    pf.settle()
+    assert seen[1] == min(base + 7, 19)       # computed on the worker
+    assert pf.take(2, _frame(2)) is not None  # computed in line: the caller's own priority
+    assert seen[2] == base
+    pf.shutdown()
+
+    # threads started by a segmenter (MediaPipe's graph executors) are lowered by their ids
+    stop = threading.Event()
+    ids: list[int] = []
+    before = thread_ids()
+    t = threading.Thread(target=lambda: (ids.append(threading.get_native_id()), stop.wait()))
+    t.start()
+    while not ids:
+        time.sleep(0.001)
+    assert lower_priority(thread_ids() - before, 3) == 1
+    assert os.getpriority(os.PRIO_PROCESS, ids[0]) == min(base + 3, 19)
+    assert os.getpriority(os.PRIO_PROCESS, 0) == base  # the caller keeps its priority
+    assert lower_priority({ids[0]}, 0) == 0
+    stop.set()
+    t.join()

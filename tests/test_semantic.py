@@ -226,6 +226,9 @@ def test_pose_check_cadence_holds_each_answer_for_its_interval():
     with pytest.raises(ValueError, match="prefetch_frames must be an integer >= 0"):
         SemanticConfig(prefetch_frames=-1)
     assert SemanticConfig(prefetch_frames=0).prefetch_frames == 0
+    for bad in (-1, 20, 2.5):
+        with pytest.raises(ValueError, match="prior_nice must be an integer in"):
+            SemanticConfig(prior_nice=bad)
 
 
 def test_default_pose_check_cadence_against_checking_every_frame(synth_people):

@@ -5,7 +5,9 @@ core idle, and MediaPipe's TFLite runtime can use it (measured at 320x240 on 2 c
 of the prior beside 10 mapping iterations, 103 of its 104 ms hidden). Beside tracking and the
 uncertainty features it only competes for the same cores (no gain, measured), so the worker
 computes only while the system opens the gate around keyframe mapping, or while the main thread
-waits for a result it needs now.
+waits for a result it needs now. The worker (and the segmenter's own threads, lowered where
+the System makes the prior) run at a lower priority (``SemanticConfig.prior_nice``), so beside
+mapping they take only the CPU it leaves idle.
 
 Guarantees (the prior keeps state across calls, e.g. its pose-check cadence):
 * every frame's prior is computed once, and frames are computed in the order they are taken;
@@ -16,6 +18,7 @@ Guarantees (the prior keeps state across calls, e.g. its pose-check cadence):
 
 from __future__ import annotations
 
+import os
 import queue
 import threading
 from concurrent.futures import Future
@@ -26,11 +29,38 @@ import numpy as np
 from mope.data import Frame
 
 
-class PriorPrefetch:
-    """``prior``: a ``SemanticPrior``. Counts are the system's frame counters (0, 1, ...)."""
+def thread_ids() -> set[int]:
+    """Native ids of this process's threads (Linux /proc; an empty set elsewhere)."""
+    try:
+        return {int(t) for t in os.listdir("/proc/self/task")}
+    except OSError:
+        return set()
 
-    def __init__(self, prior) -> None:
+
+def lower_priority(tids, nice: int) -> int:
+    """Set the niceness of the threads ``tids`` to the calling thread's plus ``nice`` (at most
+    19), so they run only on CPU the other threads leave idle. Returns how many were changed; a thread
+    that ended meanwhile, or a platform without per-thread priorities, is skipped."""
+    if nice <= 0 or not hasattr(os, "setpriority"):
+        return 0
+    target = min(os.getpriority(os.PRIO_PROCESS, 0) + nice, 19)
+    done = 0
+    for t in tids:
+        try:
+            os.setpriority(os.PRIO_PROCESS, int(t), target)
+            done += 1
+        except OSError:
+            pass
+    return done
+
+
+class PriorPrefetch:
+    """``prior``: a ``SemanticPrior``. Counts are the system's frame counters (0, 1, ...).
+    ``nice``: niceness added to the worker thread (``SemanticConfig.prior_nice``)."""
+
+    def __init__(self, prior, nice: int = 0) -> None:
         self.prior = prior
+        self.nice = nice
         self._jobs: dict[int, tuple[Future, int]] = {}  # count -> (job, frame index)
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         # one condition guards the gate state, and its lock is held while the prior computes
@@ -47,6 +77,7 @@ class PriorPrefetch:
         self._worker.start()
 
     def _run(self) -> None:
+        lower_priority({threading.get_native_id()}, self.nice)
         while True:
             item = self._queue.get()
             if item is None:

@@ -26,7 +26,7 @@ from mope.slam.config import SlamConfig, resolve
 from mope.slam.gaussians import GaussianMap, render_map
 from mope.slam.keyframes import Keyframe, KeyframeManager
 from mope.slam.mapper import Mapper
-from mope.slam.prefetch import PriorPrefetch
+from mope.slam.prefetch import PriorPrefetch, lower_priority, thread_ids
 from mope.slam.tracker import Tracker, TrackResult
 
 STAGES = ("uncertainty", "filter", "tracking", "mapping", "total")
@@ -160,8 +160,11 @@ class System:
         self.extractor = make_extractor(cfg.uncertainty, self.device)
         self.uncertainty = UncertaintyModel(cfg.uncertainty, self.device)
         use_sem = cfg.ablation.semantic_prior and cfg.semantic.kind != "none"
+        before = thread_ids()
         self.semantic = (make_semantic_prior(cfg.semantic.kind, cfg.semantic.folder,
                                              cfg=cfg.semantic) if use_sem else None)
+        # the segmenter's own threads (MediaPipe starts its graph executors here) yield to mapping
+        lower_priority(thread_ids() - before, cfg.semantic.prior_nice)
         self.posterior = PosteriorState(cfg.permanence, self.K, self.H, self.W, self.device)
         self.motion = ConstantVelocity()
         self.tracker = Tracker(cfg.tracking)
@@ -234,7 +237,7 @@ class System:
         for j, f in enumerate(list(upcoming)[:self.cfg.semantic.prefetch_frames]):
             if self._wants_prior(self.frames + 1 + j):
                 if self.prefetch is None:
-                    self.prefetch = PriorPrefetch(self.semantic)
+                    self.prefetch = PriorPrefetch(self.semantic, self.cfg.semantic.prior_nice)
                 self.prefetch.submit(self.frames + 1 + j, f)
 
     def _semantic(self, frame: Frame) -> tuple[Tensor | None, Tensor | None]:

@@ -213,6 +213,13 @@ class SemanticConfig:
     net gain), and the uncertainty features (torch) do not overlap even with mapping (11 %
     slower than one after the other), so the baseline has nothing to gain from the same
     arrangement. Keyframes come every ~7 frames at 320x240, so 8 covers the frames between."""
+    prior_nice: int = 10
+    """Niceness added to the person prior's threads (the prefetch worker and the threads the
+    segmenter starts; Linux only, 0 = as the process; at most 19). Why: the worker is meant to
+    use only the CPU that keyframe mapping leaves idle, and at equal priority it takes a share of
+    both cores whenever the mapping's torch threads are busy. The main thread keeps its priority,
+    so while it waits for a result the prior runs at full speed. Results are unchanged (the same
+    calls in the same order)."""
     sem_threshold: float = 0.35
     """d_sem threshold on q: q > sem_threshold gives d_sem = sem_floor + (1 - sem_floor)
     (q - sem_threshold) / (1 - sem_threshold), else 0 (DESIGN.md section 3)."""
@@ -229,4 +236,7 @@ class SemanticConfig:
         for name in ("every", "person_check_every", "person_search_every"):
             check_count(name, getattr(self, name))
         check_count("prefetch_frames", self.prefetch_frames, minimum=0)
+        if not (isinstance(self.prior_nice, int) and 0 <= self.prior_nice <= 19):
+            raise ValueError(f"SemanticConfig.prior_nice must be an integer in [0, 19], "
+                             f"got {self.prior_nice!r}")
         check_person_check(self.person_check)
