@@ -223,9 +223,10 @@ def background_metrics(renders: Sequence, gts: Sequence, dynamic_masks: Sequence
 
 
 class GhostMetrics:
-    """Ghosting (DESIGN.md section 6), one frame at a time: the final map rendered at the true
-    poses against the clean static background, only on pixels whose static surface was covered
-    by a dynamic object at some time (see :class:`CoveredSurface`).
+    """Ghosting (DESIGN.md section 6), one frame at a time: renders of the final map against the
+    clean static background, only on pixels whose static surface was covered by a dynamic object
+    at some time (see :class:`CoveredSurface`). DESIGN.md renders at the true poses; ``mope run``
+    renders at the estimated ones (why: ``mope.slam.outputs``).
 
     The pixels of all frames are pooled: PSNR from the MSE over every selected pixel and channel,
     MAE on 8-bit values likewise (so frames with few such pixels weigh little).
