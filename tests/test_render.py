@@ -259,15 +259,25 @@ def test_other_bad_inputs_raise():
 
 # ------------------------------------------------------------------------------- the extension
 
-def test_extension_is_cached_and_missing_compiler_is_explained(monkeypatch):
-    from mope.render import _cpu
+def test_extension_is_cached_and_missing_compiler_is_explained(monkeypatch, tmp_path):
+    from mope import _native
+    from mope.render import _cpu, available_backends
 
     mod = _cpu.load_extension()
     assert _cpu.load_extension() is mod                       # loaded once per process
     d = _cpu.build_dir()
     assert d == _cpu.build_dir() and any(d.glob("*.so"))      # one cached build, reused
+    # no compiler: the cached build still loads, and the backend is listed
     monkeypatch.setattr(_cpu, "_module", None)
-    monkeypatch.setattr(_cpu, "_compiler", lambda: None)
+    monkeypatch.setattr(_native, "_modules", {})
+    monkeypatch.setattr(_native, "compiler", lambda: None)
+    assert "cpu" in available_backends()
+    assert hasattr(_cpu.load_extension(), "forward")
+    # no compiler and no build: not listed, and using it says what to install
+    monkeypatch.setattr(_cpu, "_module", None)
+    monkeypatch.setattr(_native, "_modules", {})
+    monkeypatch.setenv("MOPE_CACHE", str(tmp_path))
+    assert "cpu" not in available_backends()
     with pytest.raises(RuntimeError, match="needs a C.. compiler: apt-get install g"):
         _cpu.load_extension()
 

@@ -80,6 +80,12 @@ def build_dir(sources: Sequence[Path], extra_cflags: Sequence[str]) -> Path:
     return root / h.hexdigest()[:16]
 
 
+def is_built(name: str, sources: Sequence[Path], extra_cflags: Sequence[str]) -> bool:
+    """A finished build of the extension ``name`` exists in its cache directory."""
+    d = build_dir(sources, extra_cflags)
+    return (d / f"{name}_{d.name}.so").is_file()
+
+
 def load_extension(name: str, sources: Sequence[Path], extra_cflags: Sequence[str], *,
                    what: str | None = None):
     """Build (first call per cache key only, up to ~1 min) or load the extension ``name``; the

@@ -47,7 +47,7 @@ def available_backends() -> list[str]:
     from mope.render import _cpu, _cuda
 
     out = []
-    if _cpu.compiler_available() or _cpu._module is not None:
+    if _cpu.usable():
         out.append("cpu")
     if _cuda.gsplat_available():
         out.append("cuda")

@@ -27,26 +27,23 @@ def _cflags() -> list[str]:
     return [*_native.STRICT_CFLAGS, *_native.simd_cflags()]
 
 
-def _compiler() -> str | None:
-    return _native.compiler()
-
-
 def build_dir() -> Path:
     return _native.build_dir(_SOURCES, _cflags())
 
 
 def load_extension():
-    """Build (first call only, ~1 min) or load the cached C++ extension."""
+    """Build (first call only, ~1 min) or load the cached C++ extension (a cached build loads
+    without a compiler)."""
     global _module
     if _module is None:
-        if _compiler() is None:  # checked here as well so that the lookup can be stubbed in tests
-            raise RuntimeError(_native.NO_COMPILER.format(what=_WHAT))
         _module = _native.load_extension("mope_raster", _SOURCES, _cflags(), what=_WHAT)
     return _module
 
 
-def compiler_available() -> bool:
-    return _compiler() is not None
+def usable() -> bool:
+    """The kernel can be loaded: it is loaded, built for this torch already, or can be built."""
+    return (_module is not None or _native.is_built("mope_raster", _SOURCES, _cflags())
+            or _native.compiler() is not None)
 
 
 class _Rasterize(torch.autograd.Function):
