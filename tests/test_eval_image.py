@@ -181,6 +181,10 @@ def test_ever_covered_masks_on_a_plane():
     assert out[0][20:28, 40:48].all() and out[1][20:28, 35:43].all()
     with pytest.raises(ValueError, match="voxel"):
         ever_covered_masks([depth], [np.eye(4)], [masks[0]], K, voxel=0.0)
+    with pytest.raises(ValueError, match=r"background_depths\[0\]: expected \(H, W\)"):
+        ever_covered_masks([depth[..., None]], [np.eye(4)], [masks[0]], K)
+    with pytest.raises(ValueError, match=r"dynamic_masks\[0\] shape"):
+        ever_covered_masks([depth], [np.eye(4)], [masks[0][:-1]], K)
 
 
 def test_images_cli(tmp_path, capsys):

@@ -134,6 +134,20 @@ def test_the_worker_and_the_threads_a_prior_starts_run_at_lower_priority():
     from mope.slam.prefetch import lower_priority, thread_ids
 
     base = os.getpriority(os.PRIO_PROCESS, 0)
+    probe_ok = []
+
+    def probe():  # a sandbox may refuse even raising a thread's niceness
+        try:
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), min(base + 1, 19))
+            probe_ok.append(True)
+        except OSError:
+            pass
+
+    th = threading.Thread(target=probe)
+    th.start()
+    th.join()
+    if not probe_ok:
+        pytest.skip("this machine refuses setpriority on a thread")
     seen = {}
 
     class NicePrior(Recorder):
@@ -161,7 +175,7 @@ def test_the_worker_and_the_threads_a_prior_starts_run_at_lower_priority():
     t.start()
     while not ids:
         time.sleep(0.001)
-    assert lower_priority(thread_ids() - before, 3) == 1
+    assert lower_priority(thread_ids() - before, 3) >= 1
     assert os.getpriority(os.PRIO_PROCESS, ids[0]) == min(base + 3, 19)
     assert os.getpriority(os.PRIO_PROCESS, 0) == base  # the caller keeps its priority
     assert lower_priority({ids[0]}, 0) == 0

@@ -486,24 +486,32 @@ def test_demo_prints_the_table_and_regenerates_data_made_with_other_arguments(tm
     assert (mine / "data" / "rgb.txt").read_text() == "# my own sequence\n" and made[1:] == []
 
 
-def test_metrics_stream_frame_by_frame_and_equal_the_list_forms(dynamic_seq, tmp_path):
-    """compute_metrics evaluates one frame at a time (its memory must not grow with the
-    sequence); its numbers must equal the list forms of mope.eval on the same renders."""
+def test_metrics_are_scored_frame_by_frame_at_the_estimated_poses(dynamic_seq, tmp_path):
+    """compute_metrics scores one frame at a time (renders at the estimated poses, the covered
+    surface from the true background and poses); its background and ghost numbers must equal a
+    direct computation (a set of voxels, pooled errors) on the same renders."""
+    import math
     from types import SimpleNamespace
 
-    from mope import eval as ev
     from mope.data.sequence import open_sequence
     from mope.slam.outputs import compute_metrics
 
     seq = open_sequence(dynamic_seq)
     n = len(seq)
     frames = [seq[i] for i in range(n)]
+    K = seq.intrinsics.K
     rng = np.random.default_rng(0)
     # a render per frame: its clean background plus noise that differs per frame, so every
     # metric depends on which frame was rendered for which position
     renders = [np.clip(f.extras["background_rgb"] + rng.normal(0, 0.02 * (1 + i), f.rgb.shape),
-                       0, 1).astype(np.float32) for i, f in enumerate(frames)]
-    by_pose = {f.pose_c2w.tobytes(): r for f, r in zip(frames, renders)}
+                       0, 1).astype(np.float64) for i, f in enumerate(frames)]
+    # estimated poses 5 cm off the truth: the map is rendered at these, never at the truth
+    est = {}
+    for i, f in enumerate(frames):
+        T = f.pose_c2w.copy()
+        T[0, 3] += 0.05
+        est[i] = T
+    by_pose = {est[i].tobytes(): r for i, r in enumerate(renders)}
 
     class Keyframes(list):  # the store: len() and .keyframes
         keyframes = property(lambda self: list(self))
@@ -517,25 +525,39 @@ def test_metrics_stream_frame_by_frame_and_equal_the_list_forms(dynamic_seq, tmp
         def render(self, pose):
             return SimpleNamespace(color=torch.from_numpy(by_pose[np.asarray(pose).tobytes()]))
 
-    system = FakeSystem()
-    est = {i: f.pose_c2w for i, f in enumerate(frames)}
+    gt = {i: f.pose_c2w for i, f in enumerate(frames)}
     ts = {i: f.timestamp for i, f in enumerate(frames)}
     (tmp_path / "images").mkdir()
     cfg = apply_overrides(SlamConfig(), {"eval_every": 3})
-    m = compute_metrics(system, seq, est, ts, dict(est), tmp_path, cfg, [0, n - 1])
-    pos = sorted({0, 3, 6, 4, n - 1})
+    m = compute_metrics(FakeSystem(), seq, est, ts, gt, tmp_path, cfg, [0, n - 1])
+    pos = sorted({0, 3, 6, 4, n - 1})  # every 3rd, the keyframe, the sampled frames
     assert m["render_frames"] == len(pos)
-    R = [renders[i] for i in pos]
-    F = [frames[i] for i in pos]
-    masks = [np.asarray(f.dynamic_mask, bool) for f in F]
-    covered = ev.ever_covered_masks([f.extras["background_depth"] for f in F],
-                                    [f.pose_c2w for f in F], masks, seq.intrinsics.K)
-    exp_ghost = ev.ghost_metrics(R, [f.extras["background_rgb"] for f in F], covered)
-    exp_bg = ev.background_metrics(R, [f.rgb for f in F], masks)
-    assert exp_ghost["ghost_pixels"] > 0
-    for k in ("ghost_psnr_db", "ghost_mae", "ghost_pixels"):
-        assert m[k] == pytest.approx(exp_ghost[k], rel=1e-12), k
-    for k in ("bg_psnr_db", "bg_mae", "tail_bg_psnr_db", "tail_bg_mae"):
-        assert m[k] == pytest.approx(exp_bg[k], rel=1e-12), k
-    assert m["psnr_db"] == pytest.approx(np.mean([ev.psnr(r, f.rgb) for r, f in zip(R, F)]))
+
+    def voxels(f):  # (H, W, 3) int voxel index of each pixel's true background point
+        d = f.extras["background_depth"].astype(np.float64)
+        v, u = np.mgrid[0:d.shape[0], 0:d.shape[1]] + 0.5
+        X = np.stack([(u - K[0, 2]) / K[0, 0] * d, (v - K[1, 2]) / K[1, 1] * d, d], -1)
+        P = X @ f.pose_c2w[:3, :3].T + f.pose_c2w[:3, 3]
+        return np.floor(P / 0.02).astype(np.int64), d > 0
+
+    covered = set()
+    for i in pos:
+        vox, ok = voxels(frames[i])
+        covered |= set(map(tuple, vox[ok & frames[i].dynamic_mask]))
+    se = count = 0
+    bg_psnr = []
+    for i in pos:
+        f, r = frames[i], renders[i]
+        vox, ok = voxels(f)
+        cov = np.array([[ok[y, x] and tuple(vox[y, x]) in covered for x in range(vox.shape[1])]
+                        for y in range(vox.shape[0])])
+        se += float(((r - f.extras["background_rgb"]) ** 2)[cov].sum())
+        count += int(cov.sum())
+        bg = ~f.dynamic_mask
+        bg_psnr.append(-10 * math.log10(float(((r - f.rgb) ** 2)[bg].mean())))
+    assert count > 0
+    assert m["ghost_pixels"] == count
+    assert m["ghost_psnr_db"] == pytest.approx(-10 * math.log10(se / (3 * count)), rel=1e-9)
+    assert m["bg_psnr_db"] == pytest.approx(np.mean(bg_psnr), rel=1e-9)
+    assert m["tail_bg_psnr_db"] == pytest.approx(np.mean(bg_psnr[-2:]), rel=1e-9)  # ceil(5 / 4)
     assert (tmp_path / "images" / f"render_{n - 1:05d}.png").is_file()

@@ -21,6 +21,7 @@ import hashlib
 import importlib.util
 import os
 import shutil
+import sys
 import threading
 import time
 import warnings
@@ -70,11 +71,13 @@ def compiler() -> str | None:
 
 
 def build_dir(sources: Sequence[Path], extra_cflags: Sequence[str]) -> Path:
-    """Cache directory of the build of ``sources`` with ``extra_cflags`` under this torch."""
+    """Cache directory of the build of ``sources`` with ``extra_cflags`` under this torch and
+    this Python."""
     h = hashlib.sha256()
     for src in sources:
         h.update(Path(src).read_bytes())
     h.update(torch.__version__.encode())
+    h.update(sys.implementation.cache_tag.encode())  # a build imports only in its own Python
     h.update(" ".join(extra_cflags).encode())
     root = Path(os.environ.get("MOPE_CACHE", Path.home() / ".cache" / "mope")) / "torch_extensions"
     return root / h.hexdigest()[:16]

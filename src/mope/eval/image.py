@@ -183,14 +183,16 @@ class BackgroundMetrics:
         self.frames = 0
         self._per: list[tuple[int, float, float]] = []  # (frame position, PSNR, MAE)
 
-    def add(self, render: Any, gt: Any, dynamic_mask: Any) -> None:
-        """render, gt: (H, W, 3) in [0, 1]; dynamic_mask: (H, W) bool (True = dynamic)."""
+    def add(self, render: Any, gt: Any, dynamic_mask: Any, frame: int | None = None) -> None:
+        """render, gt: (H, W, 3) in [0, 1]; dynamic_mask: (H, W) bool (True = dynamic);
+        ``frame`` names the frame in errors (default: its position among those added)."""
         i = self.frames
-        dm = _mask(dynamic_mask, tuple(np.shape(render)[:2]), f"dynamic_masks[{i}]", "cpu")
-        self.frames += 1
+        name = f"frame {frame}" if frame is not None else f"dynamic_masks[{i}]"
+        dm = _mask(dynamic_mask, tuple(np.shape(render)[:2]), name, "cpu")
         bg = ~dm
         if bool(bg.any()):
             self._per.append((i, psnr(render, gt, bg), mae_8bit(render, gt, bg)))
+        self.frames += 1
 
     def result(self, tail_fraction: float = 0.25) -> dict[str, Any]:
         """``{bg_psnr_db, bg_mae, tail_bg_psnr_db, tail_bg_mae, frames, tail_frames,
@@ -239,9 +241,11 @@ class GhostMetrics:
         self._count = 0  # pixels
         self._channels = None
 
-    def add(self, render: Any, clean_background: Any, ever_dynamic_mask: Any) -> None:
-        """render, clean_background: (H, W, 3) in [0, 1]; ever_dynamic_mask: (H, W) bool."""
-        i = self.frames
+    def add(self, render: Any, clean_background: Any, ever_dynamic_mask: Any,
+            frame: int | None = None) -> None:
+        """render, clean_background: (H, W, 3) in [0, 1]; ever_dynamic_mask: (H, W) bool;
+        ``frame`` names the frame in errors (default: its position among those added)."""
+        i = self.frames if frame is None else frame
         p, g = _image(render, f"renders[{i}]"), _image(clean_background, f"clean_backgrounds[{i}]")
         if p.shape != g.shape:
             raise ValueError(f"renders[{i}] shape {tuple(p.shape)} != clean_backgrounds[{i}] "
@@ -312,6 +316,10 @@ class CoveredSurface:
         self.voxel = float(voxel)
         self.frames = 0
         self._keys = np.zeros(0, np.int64)  # sorted unique covered voxel keys
+        # each frame's own unique keys, merged into _keys in one sort when the buffer is large or
+        # the surface is read (a merge per frame would re-sort the whole set every time)
+        self._pending: list[np.ndarray] = []
+        self._pending_size = 0
 
     def _voxel_keys(self, background_depth: Any, pose_c2w: Any, i: int) -> tuple[np.ndarray, np.ndarray]:
         """(H, W) valid-depth mask and the int64 voxel key of each valid pixel's point."""
@@ -331,20 +339,32 @@ class CoveredSurface:
         key = ((ijk[:, 0] + (1 << 20)) << 42) | ((ijk[:, 1] + (1 << 20)) << 21) | (ijk[:, 2] + (1 << 20))
         return valid, key
 
-    def add(self, background_depth: Any, pose_c2w: Any, dynamic_mask: Any) -> None:
-        """Pass 1, once per frame: (H, W) depth, (4, 4) pose, (H, W) bool dynamic mask."""
-        i = self.frames
+    def add(self, background_depth: Any, pose_c2w: Any, dynamic_mask: Any,
+            frame: int | None = None) -> None:
+        """Pass 1, once per frame: (H, W) depth, (4, 4) pose, (H, W) bool dynamic mask;
+        ``frame`` names the frame in errors (default: its position among those added)."""
+        i = self.frames if frame is None else frame
         m = np.asarray(dynamic_mask).astype(bool)
-        if m.shape != np.shape(background_depth):
+        if np.ndim(background_depth) == 2 and m.shape != np.shape(background_depth):
             raise ValueError(f"dynamic_masks[{i}] shape {m.shape} != background_depths[{i}] "
                              f"{np.shape(background_depth)}")
         valid, key = self._voxel_keys(background_depth, pose_c2w, i)
         self.frames += 1
-        self._keys = np.union1d(self._keys, key[m[valid]])
+        new = np.unique(key[m[valid]])
+        self._pending.append(new)
+        self._pending_size += len(new)
+        if self._pending_size > 4 * len(self._keys) + (1 << 20):
+            self._merge()
+
+    def _merge(self) -> None:
+        if self._pending:
+            self._keys = np.unique(np.concatenate([self._keys, *self._pending]))
+            self._pending, self._pending_size = [], 0
 
     def mask(self, background_depth: Any, pose_c2w: Any, i: int = 0) -> np.ndarray:
         """Pass 2: (H, W) bool, True where this view's background point is on the covered
         surface (``i`` names the frame in errors)."""
+        self._merge()
         valid, key = self._voxel_keys(background_depth, pose_c2w, i)
         out = np.zeros(valid.shape, dtype=bool)
         out[valid] = np.isin(key, self._keys)

@@ -192,10 +192,11 @@ def compute_metrics(system, seq, est: dict[int, np.ndarray], timestamps: dict[in
                 lpipss.append(val)
         have_masks = have_masks and fr.dynamic_mask is not None
         if have_masks:
-            bg.add(r, fr.rgb, np.asarray(fr.dynamic_mask, bool))
+            bg.add(r, fr.rgb, np.asarray(fr.dynamic_mask, bool), frame=i)
         if surface is not None:
             ex = fr.extras
-            ghost.add(r, ex["background_rgb"], surface.mask(ex["background_depth"], fr.pose_c2w, i))
+            ghost.add(r, ex["background_rgb"], surface.mask(ex["background_depth"], fr.pose_c2w, i),
+                      frame=i)
         if i in sample_frames:
             write_side_by_side(out / "images", i, r, fr.rgb)
     m["psnr_db"] = float(np.mean(psnrs)) if psnrs else None
@@ -232,5 +233,5 @@ def _covered_surface(seq, positions: list[int]):
         if fr.dynamic_mask is None or fr.pose_c2w is None or \
                 ex.get("background_rgb") is None or ex.get("background_depth") is None:
             return None
-        surface.add(ex["background_depth"], fr.pose_c2w, np.asarray(fr.dynamic_mask, bool))
+        surface.add(ex["background_depth"], fr.pose_c2w, np.asarray(fr.dynamic_mask, bool), frame=i)
     return surface

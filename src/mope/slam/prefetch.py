@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import os
 import queue
+import sys
 import threading
 from concurrent.futures import Future
 from contextlib import contextmanager
@@ -41,7 +42,9 @@ def lower_priority(tids, nice: int) -> int:
     """Set the niceness of the threads ``tids`` to the calling thread's plus ``nice`` (at most
     19), so they run only on CPU the other threads leave idle. Returns how many were changed; a thread
     that ended meanwhile, or a platform without per-thread priorities, is skipped."""
-    if nice <= 0 or not hasattr(os, "setpriority"):
+    # Linux only: there setpriority(PRIO_PROCESS, tid) addresses one thread; elsewhere the id of
+    # a thread is no process id, and the call could reach another process
+    if nice <= 0 or not sys.platform.startswith("linux"):
         return 0
     target = min(os.getpriority(os.PRIO_PROCESS, 0) + nice, 19)
     done = 0
@@ -49,7 +52,7 @@ def lower_priority(tids, nice: int) -> int:
         try:
             os.setpriority(os.PRIO_PROCESS, int(t), target)
             done += 1
-        except OSError:
+        except (OSError, OverflowError):
             pass
     return done
 

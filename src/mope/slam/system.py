@@ -163,8 +163,9 @@ class System:
         before = thread_ids()
         self.semantic = (make_semantic_prior(cfg.semantic.kind, cfg.semantic.folder,
                                              cfg=cfg.semantic) if use_sem else None)
-        # the segmenter's own threads (MediaPipe starts its graph executors here) yield to mapping
-        lower_priority(thread_ids() - before, cfg.semantic.prior_nice)
+        if cfg.semantic.prefetch_frames > 0:  # the segmenter's own threads (MediaPipe starts its
+            # graph executors here) do the worker's computing: they yield to mapping as it does
+            lower_priority(thread_ids() - before, cfg.semantic.prior_nice)
         self.posterior = PosteriorState(cfg.permanence, self.K, self.H, self.W, self.device)
         self.motion = ConstantVelocity()
         self.tracker = Tracker(cfg.tracking)

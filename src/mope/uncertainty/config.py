@@ -214,12 +214,15 @@ class SemanticConfig:
     slower than one after the other), so the baseline has nothing to gain from the same
     arrangement. Keyframes come every ~7 frames at 320x240, so 8 covers the frames between."""
     prior_nice: int = 10
-    """Niceness added to the person prior's threads (the prefetch worker and the threads the
-    segmenter starts; Linux only, 0 = as the process; at most 19). Why: the worker is meant to
-    use only the CPU that keyframe mapping leaves idle, and at equal priority it takes a share of
-    both cores whenever the mapping's torch threads are busy. The main thread keeps its priority,
-    so while it waits for a result the prior runs at full speed. Results are unchanged (the same
-    calls in the same order)."""
+    """Niceness added to the person prior's threads when it is computed ahead
+    (``prefetch_frames`` > 0): the prefetch worker and the threads the segmenter starts (Linux
+    only; 0 = as the process; at most 19). Why: the worker is meant to use only the CPU that
+    keyframe mapping leaves idle, and at equal priority it takes a share of both cores whenever
+    the mapping's torch threads are busy. The main thread keeps its priority; while it waits for
+    a result nothing else of this process competes, so the prior gets the cores unless other
+    processes want them. Results are unchanged (the same calls in the same order). Measured on
+    linger seeds 0-9 (alternating runs of mope with 0 and 10): 0.97x the frame time, within the
+    machine's noise (per-pair ratios 0.86-1.14)."""
     sem_threshold: float = 0.35
     """d_sem threshold on q: q > sem_threshold gives d_sem = sem_floor + (1 - sem_floor)
     (q - sem_threshold) / (1 - sem_threshold), else 0 (DESIGN.md section 3)."""
