@@ -11,7 +11,8 @@ and the keyframe store (image, depth, posterior and uncertainty at mapping resol
 person mask). Printed per length, side by side with the shortest run: peak RSS, the state at the
 end, the rest (RSS - state), and the process's peak including the evaluation after the run (its
 renders for metrics.json); for the longest run, the rest's slope over its second half in
-MB per 100 frames -- near 0 when nothing but the map and the keyframes grows.
+MB per 100 frames -- near 0 when nothing but the map and the keyframes grows. ``DIR/memory.png``
+plots the RSS, the state and the rest per frame for every run.
 
 Working memory that scales with the map (gradients, Adam moments, the rasteriser's per-Gaussian
 buffers, the cleanup's projections into the evidence keyframes) also lands in "rest" while the
@@ -158,10 +159,42 @@ def main(argv=None) -> int:
                         "--set", *a.set], check=True)
         results[n] = json.loads((out / "memory.json").read_text())
     print(table(results))
+    png = plot(results, a.out / "memory.png")
+    print(f"plot: {png}")
     if a.json:
         a.json.parent.mkdir(parents=True, exist_ok=True)
         a.json.write_text(json.dumps(results, indent=2))
     return 0
+
+
+def plot(results: dict, path: Path) -> Path:
+    """A PNG of each run per frame: its RSS (top) and, below, its state (map + keyframes, dashed)
+    and the growth of the rest (RSS - state, solid, against its first sample). In a bounded run
+    the rest levels off once the working sets are full, while the state grows with the map."""
+    import matplotlib
+
+    matplotlib.use("Agg")  # headless
+    import matplotlib.pyplot as plt
+
+    fig, (top, low) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    for n, r in sorted(results.items()):
+        f = [x[0] for x in r["samples"]]
+        line, = top.plot(f, [x[1] for x in r["samples"]], label=f"{n} frames")
+        c = line.get_color()
+        rest0 = r["samples"][0][1] - r["samples"][0][2]
+        low.plot(f, [x[1] - x[2] - rest0 for x in r["samples"]], color=c, label=f"{n}: rest, growth")
+        low.plot(f, [x[2] for x in r["samples"]], "--", color=c, label=f"{n}: map + keyframes")
+    top.set_ylabel("RSS MB")
+    low.set_ylabel("MB")
+    low.set_xlabel("frame")
+    for ax in (top, low):
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=8, ncol=2)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
 
 
 def table(results: dict) -> str:

@@ -65,3 +65,13 @@ def test_pingpong_plays_the_base_forward_and_back(mem_bench, tmp_path):
     for k, i in enumerate([0, 1, 2, 1, 0]):
         assert np.array_equal(s[k].rgb, b[i].rgb) and np.array_equal(s[k].depth, b[i].depth)
         assert np.allclose(s[k].pose_c2w, b[i].pose_c2w, atol=1e-6)
+
+
+def test_plot_writes_an_image_of_every_run(mem_bench, tmp_path):
+    import imageio.v3 as iio
+
+    res = {60: {"samples": [(0, 700.0, 1.0), (59, 790.0, 10.0)]},
+           240: {"samples": [(0, 700.0, 1.0), (239, 830.0, 40.0)]}}
+    png = mem_bench.plot(res, tmp_path / "sub" / "memory.png")
+    img = iio.imread(png)
+    assert img.shape[:2] == (600, 800) and img.std() > 0  # 8 x 6 in at 100 dpi, not blank
