@@ -182,7 +182,8 @@ def plot(results: dict, path: Path) -> Path:
         line, = top.plot(f, [x[1] for x in r["samples"]], label=f"{n} frames")
         c = line.get_color()
         rest0 = r["samples"][0][1] - r["samples"][0][2]
-        low.plot(f, [x[1] - x[2] - rest0 for x in r["samples"]], color=c, label=f"{n}: rest, growth")
+        low.plot(f, [x[1] - x[2] - rest0 for x in r["samples"]], color=c,
+                 label=f"{n}: rest, growth")
         low.plot(f, [x[2] for x in r["samples"]], "--", color=c, label=f"{n}: map + keyframes")
     top.set_ylabel("RSS MB")
     low.set_ylabel("MB")

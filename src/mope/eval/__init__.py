@@ -13,7 +13,7 @@ from mope.eval.traj import (TrajEvalConfig, evaluate_trajectory, read_tum_trajec
 
 __all__ = [
     "BackgroundMetrics", "CoveredSurface", "GhostMetrics", "TrajEvalConfig", "background_metrics",
-    "evaluate_trajectory", "ever_covered_masks", "ghost_metrics", "load_lpips", "lpips", "mae_8bit", "plot_trajectory", "psnr",
-    "read_tum_trajectory", "relative_pose_error", "result_to_json", "ssim", "ssim_map",
-    "write_json",
+    "evaluate_trajectory", "ever_covered_masks", "ghost_metrics", "load_lpips", "lpips",
+    "mae_8bit", "plot_trajectory", "psnr", "read_tum_trajectory", "relative_pose_error",
+    "result_to_json", "ssim", "ssim_map", "write_json",
 ]

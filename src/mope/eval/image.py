@@ -321,7 +321,8 @@ class CoveredSurface:
         self._pending: list[np.ndarray] = []
         self._pending_size = 0
 
-    def _voxel_keys(self, background_depth: Any, pose_c2w: Any, i: int) -> tuple[np.ndarray, np.ndarray]:
+    def _voxel_keys(self, background_depth: Any, pose_c2w: Any, i: int
+                    ) -> tuple[np.ndarray, np.ndarray]:
         """(H, W) valid-depth mask and the int64 voxel key of each valid pixel's point."""
         d = np.asarray(background_depth, dtype=np.float64)
         T = np.asarray(pose_c2w, dtype=np.float64)

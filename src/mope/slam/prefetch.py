@@ -40,8 +40,8 @@ def thread_ids() -> set[int]:
 
 def lower_priority(tids, nice: int) -> int:
     """Set the niceness of the threads ``tids`` to the calling thread's plus ``nice`` (at most
-    19), so they run only on CPU the other threads leave idle. Returns how many were changed; a thread
-    that ended meanwhile, or a platform without per-thread priorities, is skipped."""
+    19), so they run only on CPU the other threads leave idle. Returns how many were changed;
+    a thread that ended meanwhile is skipped, and off Linux nothing is changed."""
     # Linux only: there setpriority(PRIO_PROCESS, tid) addresses one thread; elsewhere the id of
     # a thread is no process id, and the call could reach another process
     if nice <= 0 or not sys.platform.startswith("linux"):
