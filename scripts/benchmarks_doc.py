@@ -3,10 +3,13 @@
     python scripts/benchmarks_doc.py           # rewrite the generated section
     python scripts/benchmarks_doc.py --check   # exit 1 when the section is out of date
 
-The files are what ``python benchmarks/slam.py ... --json docs/benchmarks/NAME.json`` writes:
-one seed ``{scenario: {method: {"metrics", "timing", "runs"}}}``, or several seeds
-``{"seeds": {seed: {...}}, "summary": {scenario: {...}}}`` (``benchmarks.slam.summarize``).
-Each file becomes a table under its name, between the ``<!-- generated:begin -->`` and
+Two kinds of file. What ``python benchmarks/slam.py ... --json docs/benchmarks/NAME.json``
+writes: one seed ``{scenario: {method: {"metrics", "timing", "runs"}}}``, or several seeds
+``{"seeds": {seed: {...}}, "summary": {scenario: {...}}}`` (``benchmarks.slam.summarize``); each
+becomes a table under its name. And earlier measurements whose run left no JSON, transcribed
+with the values as they were recorded: ``{"earlier_measurement": {"what", "command", "date",
+"results": [{"quantity", "value", "decimals", "unit"}], "note"?}}``; together they become one
+table, "Earlier measurements". All of it goes between the ``<!-- generated:begin -->`` and
 ``<!-- generated:end -->`` lines of docs/benchmarks.md; the rest of the page is left alone.
 """
 
@@ -60,20 +63,44 @@ def _seeds(doc: dict) -> list[str]:
     return rows
 
 
+def _earlier(docs: list[tuple[Path, dict]]) -> list[str]:
+    rows = ["| what | command | measured | result |", "|---|---|---|---|"]
+    for path, doc in docs:
+        e = doc["earlier_measurement"]
+        # each value with the decimals it was recorded with: never rounded another way here
+        res = ", ".join(f"{r['quantity']} {r['value']:.{int(r['decimals'])}f} {r['unit']}"
+                        for r in e["results"])
+        if e.get("note"):
+            res += f" ({e['note']})"
+        rows.append(f"| {e['what']} | `{e['command']}` | {e['date']} (`{Path(path).name}`) | "
+                    f"{res} |")
+    return rows
+
+
 def render(files: list[Path]) -> str:
     """The generated section (without the marker lines) for these JSON files, in name order."""
-    parts = []
+    parts, earlier = [], []
     for path in sorted(files, key=lambda p: p.name):
         try:
             doc = json.loads(Path(path).read_text())
         except (OSError, ValueError) as e:
             raise SystemExit(f"{path}: not a benchmark JSON file ({e})") from None
         try:
+            if isinstance(doc, dict) and "earlier_measurement" in doc:
+                _earlier([(path, doc)])  # a malformed file fails here, named
+                earlier.append((path, doc))
+                continue
             rows = _seeds(doc) if "summary" in doc and "seeds" in doc else _one_seed(doc)
-        except (KeyError, TypeError, AttributeError) as e:
+        except (KeyError, TypeError, AttributeError, ValueError) as e:
             raise SystemExit(f"{path}: not the format benchmarks/slam.py --json writes "
-                             f"(missing {e})") from None
+                             f"or an earlier measurement's (missing or bad {e})") from None
         parts.append("\n".join([f"### {Path(path).stem}", "", *rows]))
+    if earlier:
+        parts.append("\n".join([
+            "### Earlier measurements", "",
+            "Measured on the date given and not re-run since; each file says why the code it "
+            "measured still stands (`still_describes`) and where the values were first recorded.",
+            "", *_earlier(earlier)]))
     return "\n\n".join(parts) if parts else "(no docs/benchmarks/*.json files)"
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -79,3 +80,63 @@ def test_seeds_table_has_the_peers_columns(tmp_path):
     assert lines[2].endswith(" cv-fasticp ATE cm | cv-fasticp+gt ATE cm |")
     assert lines[4].endswith("| 2.00 | 7.10 | 7.00 |")
     assert lines[5].endswith("| 2.00 | n/a | n/a |")  # a scenario without peers says so
+
+
+def test_a_hand_edit_of_a_generated_table_fails_the_check(tmp_path, monkeypatch):
+    bd = _script()
+    text = (ROOT / "docs" / "benchmarks.md").read_text()
+    block = text[text.index(bd.BEGIN):text.index(bd.END)]
+    rows = [ln for ln in block.splitlines() if ln.startswith("| ") and any(c.isdigit() for c in ln)]
+    assert rows
+    for row in (rows[0], rows[-1]):  # a measured SLAM row and an earlier measurement's
+        value = next(t for t in row.split() if re.fullmatch(r"\d+\.\d+", t))
+        edited = row.replace(f" {value} ", f" {float(value) + 0.01:.2f} ", 1)
+        assert edited != row
+        doc = tmp_path / "benchmarks.md"
+        doc.write_text(text.replace(row, edited))
+        monkeypatch.setattr(bd, "DOC", doc)
+        monkeypatch.setattr(bd, "ROOT", tmp_path)
+        assert bd.main(["--check"]) == 1
+        assert bd.main([]) == 0 and doc.read_text() == text  # the script writes it back
+
+
+def test_the_page_has_no_hand_kept_table():
+    bd = _script()
+    text = (ROOT / "docs" / "benchmarks.md").read_text()
+    outside = text[:text.index(bd.BEGIN)] + text[text.index(bd.END):]
+    assert not [ln for ln in outside.splitlines() if ln.lstrip().startswith("|")], \
+        "a table outside the generated section: give it a JSON in docs/benchmarks/"
+
+
+def _earlier(results, note=None):
+    e = {"what": "rasteriser", "command": "python benchmarks/rasterizer.py", "date": "2026-12-13",
+         "results": results}
+    return {"earlier_measurement": e if note is None else {**e, "note": note}}
+
+
+def test_earlier_measurements_keep_their_recorded_decimals(tmp_path):
+    bd = _script()
+    (tmp_path / "b.json").write_text(json.dumps(_earlier(
+        [{"quantity": "forward", "value": 54.0, "decimals": 1, "unit": "ms"},
+         {"quantity": "backward", "value": 0.97, "decimals": 3, "unit": "ms"}], note="2 threads")))
+    (tmp_path / "a.json").write_text(json.dumps(_earlier(
+        [{"quantity": "fps", "value": 30, "decimals": 0, "unit": "frames/s"}])))
+    lines = bd.render(sorted(tmp_path.glob("*.json"))).splitlines()
+    assert lines[0] == "### Earlier measurements"
+    rows = [ln for ln in lines if ln.startswith("| rasteriser")]
+    assert rows == [
+        "| rasteriser | `python benchmarks/rasterizer.py` | 2026-12-13 (`a.json`) | fps 30 frames/s |",
+        "| rasteriser | `python benchmarks/rasterizer.py` | 2026-12-13 (`b.json`) | "
+        "forward 54.0 ms, backward 0.970 ms (2 threads) |"]
+    (tmp_path / "c.json").write_text(json.dumps(_earlier([{"quantity": "x", "value": 1.0}])))
+    with pytest.raises(SystemExit, match="c.json: not the format"):
+        bd.render(sorted(tmp_path.glob("*.json")))
+
+
+def test_the_earlier_measurements_say_what_they_are():
+    files = sorted((ROOT / "docs" / "benchmarks").glob("earlier_*.json"))
+    assert files
+    for f in files:
+        e = json.loads(f.read_text())["earlier_measurement"]
+        assert e["date"] and e["command"].startswith("python benchmarks/")
+        assert e["source"] and e["still_describes"]
