@@ -561,3 +561,16 @@ def test_metrics_are_scored_frame_by_frame_at_the_estimated_poses(dynamic_seq, t
     assert m["bg_psnr_db"] == pytest.approx(np.mean(bg_psnr), rel=1e-9)
     assert m["tail_bg_psnr_db"] == pytest.approx(np.mean(bg_psnr[-2:]), rel=1e-9)  # ceil(5 / 4)
     assert (tmp_path / "images" / f"render_{n - 1:05d}.png").is_file()
+    # the panels `mope eval images --run-dir` scores: exactly the 8-bit render and input (the
+    # pixels the halves of the untitled side-by-side image held before it had a title)
+    import imageio.v3 as iio
+
+    def u8(x):
+        return np.clip(np.rint(np.asarray(x, np.float32) * 255), 0, 255).astype(np.uint8)
+
+    for i in (0, n - 1):
+        panels = tmp_path / "images" / "panels"
+        assert np.array_equal(iio.imread(panels / f"render_{i:05d}.png"), u8(renders[i]))
+        assert np.array_equal(iio.imread(panels / f"input_{i:05d}.png"), u8(frames[i].rgb))
+    assert sorted(p.name for p in (tmp_path / "images" / "panels").iterdir()) == sorted(
+        f"{k}_{i:05d}.png" for k in ("input", "render") for i in (0, n - 1))

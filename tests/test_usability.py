@@ -319,18 +319,96 @@ def test_eval_images_of_one_run_folder(a_run, tmp_path):
     import imageio.v3 as iio
 
     from mope.eval.cli import main as eval_main
+    from mope.eval.image import mae_8bit, psnr, ssim
 
     js = tmp_path / "img.json"
     assert eval_main(["images", "--run-dir", str(a_run), "--json", str(js)]) == 0
     r = json.loads(js.read_text())
-    files = sorted((a_run / "images").glob("render_*.png"))
-    assert r["images"] == len(files) > 0
-    want = []
-    for p in files:  # independent PSNR of the render half against the input half
-        a = iio.imread(p)[..., :3].astype(np.float64) / 255
-        w = a.shape[1] // 2
-        want.append(10 * np.log10(1.0 / np.mean((a[:, :w] - a[:, w:]) ** 2)))
+    figures = sorted((a_run / "images").glob("render_*.png"))
+    panels = a_run / "images" / "panels"
+    assert r["images"] == len(figures) > 0
+    assert [x["name"] for x in r["per_image"]] == [p.name for p in figures]
+    want, before = [], []
+    for p in figures:
+        ren = iio.imread(panels / p.name)[..., :3]
+        inp = iio.imread(panels / p.name.replace("render_", "input_"))[..., :3]
+        assert ren.shape == inp.shape and ren.shape[:2] == (120, 160)
+        # independent PSNR of the render panel against the input panel
+        a, b = ren.astype(np.float64) / 255, inp.astype(np.float64) / 255
+        want.append(10 * np.log10(1.0 / np.mean((a - b) ** 2)))
+        # what the scoring of the untitled render | input file gave: that file, written and
+        # read back, cut in two halves at its middle
+        old = tmp_path / "old.png"
+        iio.imwrite(old, np.concatenate([ren, inp], 1))
+        o = iio.imread(old).astype(np.float64) / 255
+        a, b = o[:, :160], o[:, 160:]
+        before.append((psnr(a, b), ssim(a, b), mae_8bit(a, b)))
     assert r["psnr_db"] == pytest.approx(np.mean(want), abs=1e-6)
+    assert [(x["psnr_db"], x["ssim"], x["mae"]) for x in r["per_image"]] == before
+
+
+def test_the_render_figure_has_a_title_and_labelled_panels_the_raw_panels_beside(tmp_path):
+    import imageio.v3 as iio
+
+    from mope.slam.outputs import write_side_by_side
+
+    red = np.zeros((120, 160, 3), np.float32)
+    red[..., 0] = 1.0
+    blue = np.zeros((120, 160, 3), np.float32)
+    blue[..., 2] = 1.0
+    write_side_by_side(tmp_path, 7, blue, red)  # the render is blue, the input red
+    assert np.array_equal(iio.imread(tmp_path / "panels" / "render_00007.png"),
+                          np.broadcast_to(np.array([0, 0, 255], np.uint8), (120, 160, 3)))
+    assert np.array_equal(iio.imread(tmp_path / "panels" / "input_00007.png"),
+                          np.broadcast_to(np.array([255, 0, 0], np.uint8), (120, 160, 3)))
+    fig = iio.imread(tmp_path / "render_00007.png")[..., :3].astype(int)
+    h, w = fig.shape[:2]
+    assert (h, w) != (120, 320) and h > 120 and w > 320  # a figure, not the panels glued
+    is_red = (fig[..., 0] > 200) & (fig[..., 1] < 60) & (fig[..., 2] < 60)
+    is_blue = (fig[..., 2] > 200) & (fig[..., 0] < 60) & (fig[..., 1] < 60)
+    # input on the left, the render on the right, each shown whole
+    assert is_red[:, : w // 2].sum() > 120 * 160 and not is_red[:, w // 2:].any()
+    assert is_blue[:, w // 2:].sum() > 120 * 160 and not is_blue[:, : w // 2].any()
+    # above the panels: dark text (the title and the two panel labels) on white
+    top = np.argmax(is_red.any(1))
+    assert top > 20
+    text = fig[:top].max(-1) < 100
+    assert text[:, : w // 2].any() and text[:, w // 2:].any()
+
+
+def test_eval_images_says_what_a_run_folder_lacks(tmp_path, capsys):
+    import imageio.v3 as iio
+
+    from mope.eval.cli import main as eval_main
+
+    old = tmp_path / "old"
+    (old / "images").mkdir(parents=True)  # an older run: the untitled file, no panels
+    iio.imwrite(old / "images" / "render_00003.png", np.zeros((8, 16, 3), np.uint8))
+    assert eval_main(["images", "--run-dir", str(old)]) == 2
+    err = capsys.readouterr().err
+    assert "images/panels/render_*.png" in err and "older mope" in err
+    (old / "images" / "panels").mkdir()
+    iio.imwrite(old / "images" / "panels" / "render_00003.png", np.zeros((8, 8, 3), np.uint8))
+    assert eval_main(["images", "--run-dir", str(old)]) == 2
+    assert "input_00003.png is missing" in capsys.readouterr().err
+
+
+def test_overwrite_removes_the_panels_and_nothing_else(tmp_path):
+    from mope.slam.runfolder import remove_run_files
+
+    out = tmp_path / "run"
+    panels = out / "images" / "panels"
+    panels.mkdir(parents=True)
+    for name in ("render_00001.png", "input_00001.png"):
+        (panels / name).write_bytes(b"png")
+    (out / "images" / "render_00001.png").write_bytes(b"png")
+    remove_run_files(out)
+    assert not (out / "images").exists()  # emptied: gone
+    panels.mkdir(parents=True)
+    (panels / "input_00002.png").write_bytes(b"png")
+    (panels / "mine.png").write_bytes(b"keep")
+    remove_run_files(out)
+    assert sorted(p.name for p in panels.iterdir()) == ["mine.png"]
 
 
 def test_eval_images_needs_folders_or_a_run(tmp_path, capsys):

@@ -11,7 +11,8 @@ every method, aligned as for the ATE); side-by-side images (input / MoPe / memor
 background) at the frames where people pause (meta.json ``pause_frames``): each run's *final*
 map (``map.ply``) rendered at its estimated pose of that frame (``traj_est.txt``), where a
 paused person baked into the map shows as a ghost; without a map, the renders the run saved
-(``images/render_<i>.png``, nearest saved frame); posterior overlays (``images/posterior_<i>.png``)
+(the render panel ``images/panels/render_<i>.png`` of ``images/render_<i>.png``, nearest saved
+frame); posterior overlays (``images/posterior_<i>.png``)
 of MoPe and memoryless at the saved frames nearest the pauses; the timing breakdown per stage.
 Anything a run did not save is said so on the page, never invented.
 """
@@ -293,11 +294,6 @@ def _saved_frames(run: Path, prefix: str) -> dict[int, Path]:
     return out
 
 
-def _render_only(img: np.ndarray, width: int) -> np.ndarray:
-    """mope.slam saves ``render | input`` side by side; keep the render half."""
-    return img[:, :width] if img.shape[1] == 2 * width else img
-
-
 class _FinalMap:
     """The final map of a run (map.ply) rendered at the run's estimated pose of a frame: what a
     person sees in the map afterwards at the moment someone paused (ghosts show here)."""
@@ -345,6 +341,8 @@ def _pick_frames(pause: list[int], available: list[int], k: int) -> list[tuple[i
 
 
 def _renders_section(run_dir: Path, suite: dict, records: dict, assets: _Assets, k: int) -> str:
+    from mope.slam.outputs import render_panels
+
     main = suite["layout"].get("main")
     if not main:
         return "<p>No MoPe / memoryless runs in this bench.</p>"
@@ -365,8 +363,9 @@ def _renders_section(run_dir: Path, suite: dict, records: dict, assets: _Assets,
         except Exception as e:
             blocks_r.append(f"<h4>{html.escape(name)}</h4><p>cannot open the data ({html.escape(str(e))}).</p>")
             continue
-        W = seq.intrinsics.width
-        rend = {m: _saved_frames(recs[m]["dir"], "render") for m in TRAJ_METHODS}
+        # the render panel of each images/render_<i>.png (the figure itself is for people)
+        rend = {m: {i: r for i, (r, _) in render_panels(recs[m]["dir"]).items()}
+                for m in TRAJ_METHODS}
         post = {m: _saved_frames(recs[m]["dir"], "posterior") for m in TRAJ_METHODS}
         common_p = sorted(set(post["mope"]) & set(post["memoryless"]))
         ptxt = f"pause frames {pause[:8]}{'...' if len(pause) > 8 else ''}" if pause else "no pause frames (no one stops)"
@@ -389,7 +388,7 @@ def _renders_section(run_dir: Path, suite: dict, records: dict, assets: _Assets,
             tag = f"{_safe(name)}_{f:05d}"
             figs.append(_figure(assets.save(f"in_{tag}.png", _read_u8(Path(paths["rgb"]))), f"input, frame {f}"))
             for m, lab in (("mope", "MoPe"), ("memoryless", "memoryless")):
-                img = final[m].render(float(seq.timestamps[f])) if final else _render_only(_read_u8(rend[m][f]), W)
+                img = final[m].render(float(seq.timestamps[f])) if final else _read_u8(rend[m][f])
                 if img is None:
                     figs.append(_missing(f"{lab}", "no estimated pose for this frame"))
                 else:
@@ -535,7 +534,7 @@ def _page(run_dir: Path, suite: dict, tables, records, assets: _Assets,
 def write_run_report(run_dir: Path, out: Path | None = None, *, embed: bool = False) -> Path:
     """The page of one ``mope run --out DIR`` folder: what ran, its metrics.json and
     timing.json, and the images it saved (trajectory, posterior / uncertainty overlays,
-    render | input). Images are linked where they are (``DIR/images``), or inlined with
+    input | map render). Images are linked where they are (``DIR/images``), or inlined with
     ``embed``; nothing is copied. Returns the HTML path (default DIR/report/index.html)."""
     run_dir = Path(run_dir)
     metrics = json.loads((run_dir / "metrics.json").read_text())
@@ -571,7 +570,7 @@ def write_run_report(run_dir: Path, out: Path | None = None, *, embed: bool = Fa
     body += ["<h2 id=trajectory>Trajectory</h2>", '<div class="grid">' + "".join(figs) + "</div>"]
     for prefix, heading in (("posterior", "Dynamic posterior p_t"),
                             ("uncertainty", "Uncertainty beta_t"),
-                            ("render", "Final map rendered | input")):
+                            ("render", "Input | final map rendered at the estimated pose")):
         saved = _saved_frames(run_dir, prefix)
         figs = [_figure(src(saved[f]), f"{prefix}, frame {f}") for f in sorted(saved)]
         body += [f"<h2 id={prefix}>{heading}</h2>",

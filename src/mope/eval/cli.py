@@ -54,8 +54,9 @@ class ImagesArgs:
     gt_dir: Path | None = None
     """folder of ground-truth images with the same file names"""
     run_dir: Path | None = None
-    """instead of the two folders: a `mope run --out` folder, whose images/render_<i>.png
-    (final map rendered | input, 8-bit) are scored"""
+    """instead of the two folders: a `mope run --out` folder; the final map rendered at frame
+    i's estimated pose is scored against the input frame, from the 8-bit panels of each
+    images/render_<i>.png that the run keeps in images/panels/"""
     mask_dir: Path | None = None
     """optional folder of dynamic masks (same stems, PNG, >127 = dynamic): adds background metrics"""
     tail_fraction: float = 0.25
@@ -159,25 +160,31 @@ def evaluate_image_dirs(render_dir: Path, gt_dir: Path, mask_dir: Path | None = 
 
 def evaluate_run_images(run_dir: Path) -> dict:
     """Mean PSNR/SSIM/MAE (+ LPIPS when available) of the renders a ``mope run`` folder saved:
-    each ``images/render_<i>.png`` holds the final map rendered at frame i's estimated pose and
-    the input frame side by side (8-bit; metrics.json scores the float renders, so its values
-    differ in the last digits)."""
-    folder = Path(run_dir) / "images"
-    files = sorted(folder.glob("render_*.png")) if folder.is_dir() else []
-    if not files:
+    for each ``images/render_<i>.png`` (a titled figure for people) the run keeps its two panels,
+    ``images/panels/render_<i>.png`` (the final map rendered at frame i's estimated pose) and
+    ``images/panels/input_<i>.png`` (the input frame), 8-bit; these are scored (metrics.json
+    scores the float renders, so its values differ in the last digits)."""
+    from mope.slam.outputs import render_panels
+
+    panels = render_panels(run_dir)
+    if not panels:
+        old = sorted((Path(run_dir) / "images").glob("render_*.png"))
         raise DataError(f"{run_dir}: not a mope run folder with saved renders "
-                        f"(images/render_*.png)")
+                        f"(images/panels/render_*.png)" +
+                        (f"; its {len(old)} images/render_*.png were written by an older mope "
+                         f"without the panels: rerun it" if old else ""))
+    for r, g in panels.values():
+        if not g.is_file():
+            raise DataError(f"{r}: its input panel {g} is missing")
 
     def pairs():
-        for p in files:
-            a = _read_image(p)
-            if a.shape[1] % 2:
-                raise DataError(f"{p}: expected render | input side by side (even width), got "
-                                f"{a.shape[1]} px")
-            w = a.shape[1] // 2
-            yield p.name, a[:, :w], a[:, w:]
+        for r, g in panels.values():  # in frame order
+            a, b = _read_image(r), _read_image(g)
+            if a.shape != b.shape:
+                raise DataError(f"{r}: shape {a.shape} != {g} shape {b.shape}")
+            yield r.name, a, b
 
-    return _score(pairs(), len(files), None, 0.25)
+    return _score(pairs(), len(panels), None, 0.25)
 
 
 def _score(pairs, total: int, mask_dir: Path | None, tail_fraction: float) -> dict:

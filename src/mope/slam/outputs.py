@@ -2,7 +2,7 @@
 
 run.json (``mope.slam.runfolder``), config.json, traj_est.txt (TUM, every frame, flushed as it
 goes), map.ply (3DGS layout), metrics.json, timing.json, images/ (posterior / uncertainty
-overlays, render | input, trajectory).
+overlays, input | map render (its 8-bit panels under images/panels/), trajectory).
 
 Ghost metric decision: the final map is rendered at the ESTIMATED poses of the evaluated frames
 (the map is built in, and consistent with, the estimated frame; rendering at ground-truth poses
@@ -157,10 +157,56 @@ def _titled_overlay(path: Path, img: np.ndarray, cmap: str, limits: tuple[float,
 
 
 def write_side_by_side(folder: Path, index: int, render: np.ndarray, image: np.ndarray) -> None:
+    """images/render_<i>.png: the input and the map rendered at frame i's estimated pose, titled,
+    each panel labelled. The two panels themselves go to images/panels/input_<i>.png and
+    images/panels/render_<i>.png (8-bit, the pixels the figure shows, unscaled)."""
     import imageio.v3 as iio
 
-    folder.mkdir(parents=True, exist_ok=True)
-    iio.imwrite(folder / f"render_{index:05d}.png", _u8(np.concatenate([render, image], 1)))
+    from mope.slam.runfolder import PANELS
+
+    # the programs that read the panels (mope eval images --run-dir, mope report) take these
+    # files: the figure is for people, its layout may change, it is never cropped
+    panels = folder / PANELS
+    panels.mkdir(parents=True, exist_ok=True)
+    r8, i8 = _u8(render), _u8(image)
+    iio.imwrite(panels / f"render_{index:05d}.png", r8)
+    iio.imwrite(panels / f"input_{index:05d}.png", i8)
+    _titled_pair(folder / f"render_{index:05d}.png", i8, r8, index)
+
+
+def render_panels(run_dir: Path) -> dict[int, tuple[Path, Path]]:
+    """The panels a run saved: {frame index: (render PNG, input PNG)} for every render panel
+    (the input's path is where it should be; a caller that needs it checks that it is there)."""
+    from mope.slam.runfolder import PANELS
+
+    folder = Path(run_dir) / "images" / PANELS
+    out = {}
+    for p in sorted(folder.glob("render_*.png")) if folder.is_dir() else []:
+        try:
+            i = int(p.stem[len("render_"):])
+        except ValueError:
+            continue
+        out[i] = (p, folder / f"input_{p.stem[len('render_'):]}.png")
+    return dict(sorted(out.items()))
+
+
+def _titled_pair(path: Path, image_u8: np.ndarray, render_u8: np.ndarray, index: int) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")  # headless
+    import matplotlib.pyplot as plt
+
+    h, w = image_u8.shape[:2]
+    fig_w = 9.0
+    fig, axes = plt.subplots(1, 2, figsize=(fig_w, fig_w / 2 * h / w + 0.5), layout="constrained")
+    for ax, img, label in ((axes[0], image_u8, "input"),
+                           (axes[1], render_u8, "map render at the estimated pose")):
+        ax.imshow(img, interpolation="nearest")
+        ax.set_axis_off()
+        ax.set_title(label, fontsize=9)
+    fig.suptitle(f"frame {index}: the input and the final map", fontsize=10)
+    fig.savefig(path, dpi=100, bbox_inches="tight")
+    plt.close(fig)
 
 
 # ------------------------------------------------------------------ metrics

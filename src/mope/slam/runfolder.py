@@ -24,6 +24,8 @@ RUN_FILES = ("run.json", "config.json", "traj_est.txt", "map.ply", "metrics.json
 IMAGES = "images"
 #: the files a run writes under images/ (mope.slam.outputs)
 IMAGE_NAMES = re.compile(r"(posterior|uncertainty|render)_\d+\.png|trajectory\.png")
+#: images/panels/: the 8-bit panels of each render_<i>.png (mope.slam.outputs)
+PANELS, PANEL_NAMES = "panels", re.compile(r"(render|input)_\d+\.png")
 
 STATES = ("running", "completed", "interrupted", "failed")
 
@@ -88,11 +90,18 @@ def remove_run_files(out: Path) -> None:
                 p.unlink()
     img = out / IMAGES
     if img.is_dir() and not img.is_symlink():
-        for p in img.iterdir():
-            if IMAGE_NAMES.fullmatch(p.name) and p.is_file():
+        _remove_named(img / PANELS, PANEL_NAMES)  # first: an emptied images/ goes too
+        _remove_named(img, IMAGE_NAMES)
+
+
+def _remove_named(folder: Path, names: re.Pattern) -> None:
+    """The files of ``folder`` whose names match, and the folder when that empties it."""
+    if folder.is_dir() and not folder.is_symlink():
+        for p in folder.iterdir():
+            if names.fullmatch(p.name) and p.is_file():
                 p.unlink()
-        if not any(img.iterdir()):
-            img.rmdir()
+        if not any(folder.iterdir()):
+            folder.rmdir()
 
 
 def read_run_json(out: Path) -> dict | None:
