@@ -151,6 +151,27 @@ def test_report_loads_in_chromium_and_images_exist(bench_dir, tmp_path):
         assert all(int(f.split(".")[0]) in pause for f in frames)
 
 
+def test_without_a_map_the_report_shows_the_saved_render_panel(bench_dir, tmp_path):
+    """No map.ply: the renders the runs saved are shown, read from their panels (the titled
+    images/render_<i>.png figure is never cropped), pixel for pixel."""
+    copy = tmp_path / "bench"
+    shutil.copytree(bench_dir, copy, symlinks=True)
+    suite = copy / "suite.json"  # the runs' folders may be recorded absolute
+    suite.write_text(suite.read_text().replace(str(bench_dir), str(copy)))
+    for m in ("mope", "memoryless"):
+        for ply in (copy / "runs" / "stop_and_go" / m).glob("seed*/map.ply"):
+            ply.unlink()
+    assert report_main([str(copy)]) == 0
+    assets = copy / "report" / "index_assets"
+    shown = sorted(assets.glob("mope_stop_and_go_*.png"))
+    assert shown
+    for f in shown:
+        panel = copy / "runs/stop_and_go/mope/seed0/images/panels" / f"render_{f.stem.split('_')[-1]}.png"
+        assert np.array_equal(iio.imread(f), iio.imread(panel)[..., :3])
+    page = (copy / "report" / "index.html").read_text()
+    assert "render saved during the run" in page
+
+
 def test_embedded_report_is_one_file(bench_dir, tmp_path):
     out = tmp_path / "one" / "report.html"
     assert report_main([str(bench_dir), "--out", str(out), "--embed"]) == 0
