@@ -83,10 +83,10 @@ def write_pingpong(base: Path, out: Path, frames: int) -> Path:
 
 def child(data: Path, out: Path, method: str, width: int, height: int, overrides: list) -> dict:
     from mope.slam.api import run_slam
-    from mope.slam.config import SlamConfig, apply_overrides, parse_overrides
+    from mope.slam.config import parse_overrides, preset_config
     from mope.slam.outputs import current_rss_mb, peak_rss_mb
 
-    cfg = apply_overrides(SlamConfig(method=method), parse_overrides(overrides))
+    cfg = preset_config(method, parse_overrides(overrides))
     kf_b = keyframe_bytes(cfg, width, height)
     samples: list[tuple[int, float, float]] = []  # (frame, rss MB, state MB)
     kfs = 0

@@ -79,15 +79,15 @@ def sequence(a, scenario: str, seed: int) -> Path:
 def run_one(a, scenario: str, seed: int, overrides: dict) -> dict:
     from mope import eval as ev
     from mope.slam.api import run_slam
-    from mope.slam.config import SlamConfig, apply_overrides
+    from mope.slam.config import apply_overrides, preset_config
 
     data = sequence(a, scenario, seed)
     mono = ({"depth_model": str(a.depth_model), "depth_model_kind": a.depth_model_kind}
             if a.depth_model is not None else
             {"depth_prior": str(data / "depth_prior_relative"), "depth_prior_kind": "relative"})
-    cfgs = {"mope-mono": SlamConfig(method="mope", **mono),
-            "memoryless-mono": SlamConfig(method="memoryless", **mono),
-            "mope-rgbd": SlamConfig(method="mope")}
+    cfgs = {"mope-mono": preset_config("mope", mono),
+            "memoryless-mono": preset_config("memoryless", mono),
+            "mope-rgbd": preset_config("mope")}
     out = {}
     for name, cfg in cfgs.items():
         cfg = apply_overrides(cfg, overrides)

@@ -41,7 +41,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=None,
                     help="run every seed in turn and summarise over them (overrides --seed)")
     ap.add_argument("--scenarios", nargs="+", default=["static", "stop_and_go", "linger"])
-    ap.add_argument("--methods", nargs="+", default=["mope", "memoryless"])
+    ap.add_argument("--methods", nargs="+", default=["mope", "memoryless"],
+                    help="presets to compare (mope.slam.config.PRESETS)")
     ap.add_argument("--out", type=Path, default=Path("bench_out/slam"))
     ap.add_argument("--json", type=Path, default=None, help="write all numbers here")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
@@ -87,7 +88,7 @@ def run_seed(a, seed: int, overrides: dict, runs_dir: Path, warm: bool) -> dict:
     """Both methods on every scenario of one seed (data in ``a.out``, runs in ``runs_dir``) ->
     {scenario: {method: mean + runs}}."""
     from mope.slam.api import run_slam, warm_up
-    from mope.slam.config import SlamConfig, apply_overrides, parse_overrides
+    from mope.slam.config import parse_overrides, preset_config
     from mope.synth import SynthConfig, generate
 
     synth = parse_overrides(a.synth)
@@ -101,12 +102,12 @@ def run_seed(a, seed: int, overrides: dict, runs_dir: Path, warm: bool) -> dict:
                                  progress=not a.no_progress, **synth))
         if warm and a.warmup_frames > 0 and not results:  # the methods run one after the other
             warm_up(data, a.out / "_warmup",
-                    [apply_overrides(SlamConfig(method=m), overrides) for m in a.methods],
+                    [preset_config(m, overrides) for m in a.methods],
                     a.warmup_frames, overwrite=True)
         runs: dict = {m: [] for m in a.methods}
         for rep in range(max(1, a.repeat)):
             for method in (a.methods if rep % 2 == 0 else a.methods[::-1]):
-                cfg = apply_overrides(SlamConfig(method=method), overrides)
+                cfg = preset_config(method, overrides)
                 out = runs_dir / (f"{sc}_{method}" if a.repeat <= 1 else f"{sc}_{method}_r{rep}")
                 # overwrite: the script owns these folders (a rerun replaces its runs)
                 r = run_slam(data, out, cfg, progress=not a.no_progress, overwrite=True)

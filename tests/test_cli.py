@@ -163,7 +163,7 @@ def test_run_help_is_short_and_help_all_is_complete(capsys):
     short = _help(["run", "--help"], capsys)
     full = _help(["run", "--help-all"], capsys)
     for flag in ("--data", "--out", "--intrinsics", "--fps", "--depth-prior", "--max-frames",
-                 "--no-progress", "--verbose", "--method"):
+                 "--no-progress", "--verbose", "--preset"):
         assert flag in short and flag in full, flag
     assert "--permanence.tau-ins" in full and "--permanence.tau-ins" not in short
     assert "--permanence.*" in short and "--help-all" in short

@@ -8,17 +8,17 @@ from pathlib import Path
 import pytest
 
 from mope.cli import main
-from mope.slam.config import SlamConfig, config_to_dict, load_config
+from mope.slam.config import PRESETS, SlamConfig, config_to_dict, load_config, preset_config
 from mope.slam.config_cli import dump_text
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.mark.parametrize("preset", ["mope", "memoryless"])
+@pytest.mark.parametrize("preset", list(PRESETS))
 def test_dump_reads_back_as_the_preset(tmp_path, preset):
     out = tmp_path / "c.yaml"
     assert main(["config", "dump", "--preset", preset, "--out", str(out)]) == 0
-    assert config_to_dict(load_config(out)) == config_to_dict(SlamConfig(method=preset))
+    assert load_config(out) == preset_config(preset)
 
 
 def test_every_setting_has_its_help():

@@ -141,7 +141,7 @@ def test_a_run_with_a_depth_network_times_its_own_stage(tmp_path):
     assert m["ate_align"] == "sim3" and m["depth_alignment"]["frames"] == 5
     assert m["depth_alignment"]["network"] == str(model)
     cfgj = json.loads((tmp_path / "run" / "config.json").read_text())
-    assert cfgj["tracking"]["depth_weight"] == 0.0  # mono.tracking_depth_weight
+    assert cfgj["resolved"]["mono"]["tracking_depth_weight"] == 0.0  # the tracker's weight
     # first frame: t = 0 and s gives the median depth depth_scale = 2 m (1 / D = s * pred)
     from mope.data import open_sequence
 

@@ -11,8 +11,8 @@ import torch
 
 from mope.data import Intrinsics
 from mope.geometry import project, se3_exp, transform_points, invert_pose
-from mope.slam.config import (ABLATION_ROWS, SlamConfig, ablation_preset, apply_overrides,
-                              config_from_dict, config_to_dict, load_config, resolve)
+from mope.slam.config import (SlamConfig, apply_overrides, config_from_dict, config_to_dict,
+                              load_config)
 from mope.slam.gaussians import SH_C0, GaussianMap
 from mope.slam.tracker import Tracker
 from mope.slam.config import TrackingConfig
@@ -188,17 +188,17 @@ def test_robust_weight_is_the_irls_weight_of_its_loss():
 
 def test_config_overrides_and_unknown_key():
     cfg = apply_overrides(SlamConfig(), {"permanence.tau_ins": 0.5, "mapping.iterations": 7,
-                                         "method": "memoryless", "tracking.iterations": [3, 2]})
+                                         "tracking.iterations": [3, 2]})
     assert cfg.permanence.tau_ins == 0.5 and cfg.mapping.iterations == 7
-    assert cfg.tracking.iterations == (3, 2) and cfg.method == "memoryless"
+    assert cfg.tracking.iterations == (3, 2)
     with pytest.raises(ValueError) as e:
         apply_overrides(SlamConfig(), {"permanence.tau_inss": 0.5})
     msg = str(e.value)
     assert "permanence.tau_inss" in msg and "tau_ins" in msg and "rho" in msg
     with pytest.raises(ValueError, match="mapping.iterations"):
         apply_overrides(SlamConfig(), {"mapping.iterations": "many"})
-    with pytest.raises(ValueError, match="method"):
-        apply_overrides(SlamConfig(), {"method": "magic"})
+    with pytest.raises(ValueError, match="method.*it is now preset"):
+        apply_overrides(SlamConfig(), {"method": "memoryless"})
     # values: the error names the field
     for key, bad in (("tracking.robust_kernel", "tukey"), ("tracking.robust_scale", 0.0),
                      ("tracking.sigma_depth", -1.0), ("tracking.iterations", []),
@@ -229,7 +229,7 @@ def test_parse_overrides_reads_json_values_and_names_a_bad_item():
             parse_overrides([bad])
 
 
-def test_config_roundtrip_file_and_presets(tmp_path):
+def test_config_roundtrip_and_file(tmp_path):
     cfg = apply_overrides(SlamConfig(), {"keyframes.window": 3, "ablation.opacity_decay": False})
     d = config_to_dict(cfg)
     assert config_from_dict(d) == cfg
@@ -240,23 +240,6 @@ def test_config_roundtrip_file_and_presets(tmp_path):
     f.write_text(json.dumps({"bogus": 1}))
     with pytest.raises(ValueError, match="c.json.*bogus"):
         load_config(f)
-    assert [ablation_preset(r).temporal_fusion for r in ABLATION_ROWS] == [True] * 5 + [False]
-    full = ablation_preset("full")
-    assert full.semantic_prior and full.insertion_gating and full.opacity_decay
-    assert not any([ablation_preset("temporal_fusion").semantic_prior,
-                    ablation_preset("tf_semantic").insertion_gating,
-                    ablation_preset("tf_gating").opacity_decay,
-                    ablation_preset("tf_decay").insertion_gating])
-    # memoryless = the WildGS-SLAM-like baseline: p_t = m_t and none of MoPe's components,
-    # whatever the ablation switches say
-    r = resolve(SlamConfig(method="memoryless", ablation=full))
-    assert r.permanence.memoryless and not r.ablation.temporal_fusion
-    assert not (r.ablation.semantic_prior or r.ablation.insertion_gating or r.ablation.opacity_decay)
-    assert not resolve(SlamConfig()).permanence.memoryless
-    # no_memory: the full system with only the memory off
-    r = resolve(SlamConfig(ablation=ablation_preset("no_memory")))
-    assert r.permanence.memoryless and r.ablation.semantic_prior and r.ablation.insertion_gating \
-        and r.ablation.opacity_decay
 
 
 # ------------------------------------------------------------------ Gaussian map

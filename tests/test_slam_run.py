@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from mope.slam.api import run_slam
-from mope.slam.config import SlamConfig, apply_overrides
+from mope.slam.config import SlamConfig, apply_overrides, load_config, preset_config
 
 # small and fast: a few mapping iterations, no person segmenter (tested with it in one run)
 FAST = {"semantic.kind": "none", "mapping.first_iterations": 30, "mapping.iterations": 8,
@@ -64,8 +64,8 @@ def test_run_static_writes_everything(static_seq, tmp_path):
         assert m["lpips_unavailable"]
     ts, poses = read_tum_trajectory(out / "traj_est.txt")
     assert len(ts) == 8 and np.allclose(poses[0], np.eye(4), atol=1e-6)
-    cfg = json.loads((out / "config.json").read_text())
-    assert cfg["method"] == "mope" and cfg["permanence"]["memoryless"] is False
+    rec = json.loads((out / "config.json").read_text())
+    assert rec["preset"] == "mope" and rec["resolved"]["permanence"]["memoryless"] is False
     assert len(GaussianMap.from_ply(out / "map.ply")) == m["num_gaussians"]
     imgs = {p.name.split("_")[0] for p in (out / "images").iterdir()}
     assert {"posterior", "uncertainty", "render", "trajectory.png"} <= imgs
@@ -77,14 +77,17 @@ def test_run_dynamic_both_methods_ghost_metrics(dynamic_seq, tmp_path):
     the memoryless run is the WildGS-SLAM-like baseline (p_t = m_t, no gate)."""
     out = {}
     for method in ("mope", "memoryless"):
-        cfg = apply_overrides(SlamConfig(method=method),
-                              {**FAST, "semantic.kind": "mediapipe" if method == "mope" else "none"})
+        cfg = preset_config(method,
+                            {**FAST, "semantic.kind": "mediapipe" if method == "mope" else "none"})
         out[method] = run_slam(dynamic_seq, tmp_path / method, cfg, progress=False)["metrics"]
         m = out[method]
         assert m["bg_psnr_db"] is not None and m["ghost_psnr_db"] is not None, m
         assert m["ghost_pixels"] > 0
     c = json.loads((tmp_path / "memoryless" / "config.json").read_text())
-    assert c["permanence"]["memoryless"] is True and c["ablation"]["insertion_gating"] is False
+    assert c["preset"] == "memoryless" and c["overrides"] == {**FAST, "semantic.kind": "none"}
+    assert c["resolved"]["permanence"]["memoryless"] is True
+    assert c["resolved"]["ablation"]["insertion_gating"] is False
+    assert load_config(tmp_path / "memoryless" / "config.json") == cfg  # reusable as it ran
 
 
 def test_monocular_is_refused(tmp_path):
@@ -168,8 +171,8 @@ def test_uncertainty_evidence_counts_only_where_the_map_renders(static_seq, supp
     from mope.slam.api import open_for_slam
     from mope.slam.system import System
 
-    cfg = apply_overrides(SlamConfig(method="memoryless"),
-                          {**FAST, "permanence.unc_support_alpha": support_alpha,
+    cfg = preset_config("memoryless",
+                        {**FAST, "permanence.unc_support_alpha": support_alpha,
                            "tracking.resolution_scale": track_scale})
     seq = open_for_slam(static_seq, cfg)
     system = System(cfg, seq.intrinsics)
@@ -360,12 +363,12 @@ def test_resolution_scales_are_validated(static_seq):
 def test_warm_up_runs_each_config_on_the_first_frames(static_seq, tmp_path):
     from mope.slam.api import warm_up
 
-    cfgs = [apply_overrides(SlamConfig(method=m), FAST) for m in ("mope", "memoryless")]
+    cfgs = [preset_config(m, FAST) for m in ("mope", "memoryless")]
     warm_up(static_seq, tmp_path / "w", cfgs, frames=3)
     for i, method in enumerate(("mope", "memoryless")):
         t = json.loads((tmp_path / "w" / str(i) / "timing.json").read_text())
         c = json.loads((tmp_path / "w" / str(i) / "config.json").read_text())
-        assert t["frames"] == 3 and t["completed"] and c["method"] == method
+        assert t["frames"] == 3 and t["completed"] and c["preset"] == method
     warm_up(static_seq, tmp_path / "none", cfgs, frames=0)
     assert not (tmp_path / "none").exists()
 

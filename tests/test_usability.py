@@ -56,9 +56,10 @@ def test_run_without_mediapipe_goes_on_and_says_so(seq, tmp_path, monkeypatch, c
     m = json.loads((out / "metrics.json").read_text())
     assert m["completed"] and m["person_prior"] == "off"
     assert "mediapipe is not installed" in m["person_prior_off"]
-    cfg = json.loads((out / "config.json").read_text())
-    assert cfg["ablation"]["semantic_prior"] is False  # config.json says what ran
-    assert cfg["semantic"]["kind"] == "mediapipe"
+    rec = json.loads((out / "config.json").read_text())
+    assert rec["resolved"]["ablation"]["semantic_prior"] is False  # config.json says what ran
+    assert rec["overrides"]["ablation.semantic_prior"] is False
+    assert rec["resolved"]["semantic"]["kind"] == "mediapipe"
 
 
 def test_run_with_a_folder_prior_records_it(seq, tmp_path):

@@ -84,7 +84,7 @@ def run_one(spec: RunSpec) -> dict:
     if m.kind == "slam":
         from mope.bench.suite import slam_api, slam_config_for
 
-        run_slam = slam_api()[3]
+        run_slam = slam_api()[2]
 
         # the runner owns the folder: a retry replaces what an earlier attempt wrote
         return run_slam(Path(spec.data_dir), out, slam_config_for(spec), progress=False,

@@ -10,7 +10,7 @@ deterministic there and runs once.
 
 Sharing: the paper's ablation row "full" and the sweep value tau_ins equal to the default are the
 same configuration as the plain MoPe run; :func:`build_suite` then points those table cells at
-the ``mope`` run instead of computing it twice (decided by comparing the resolved SlamConfigs).
+the ``mope`` run instead of computing it twice (decided by comparing the complete SlamConfigs).
 """
 
 from __future__ import annotations
@@ -40,8 +40,8 @@ ABLATION_LABELS = {
     "full": "MoPe (full)",
     "no_memory": "MoPe (full) without temporal fusion",
 }
-"""Table V rows, in the paper's order, keyed by mope.slam.ablation_preset names; the last row
-(not in the paper) switches only the memory off, to isolate Motion Permanence."""
+"""Table V rows, in the paper's order, keyed by the rows of mope.slam.config.ABLATION_ROWS; the
+last row (not in the paper) switches only the memory off, to isolate Motion Permanence."""
 
 
 @dataclass(frozen=True)
@@ -123,9 +123,8 @@ class MethodSpec:
     label: str
     kind: str
     """"slam" (mope.slam.run_slam) or "opencv" (odometry_cv.run_cv_odometry)."""
-    slam_method: str = "mope"
-    ablation: str | None = None
-    """mope.slam.ablation_preset row, or None for the default switches."""
+    preset: str = "mope"
+    """The SlamConfig preset of a slam run (mope.slam.config.PRESETS)."""
     overrides: tuple = ()
     """Dotted SlamConfig overrides as ((key, value), ...), e.g. (("permanence.tau_ins", 0.5),)."""
     odometry: str | None = None
@@ -143,12 +142,14 @@ def opencv_method(variant: str, gt_masks: bool = False) -> MethodSpec:
                       kind="opencv", odometry=variant, gt_masks=gt_masks)
 
 
-MEMORYLESS = MethodSpec("memoryless", "Memoryless baseline", "slam", slam_method="memoryless")
-MOPE = MethodSpec("mope", "MoPe", "slam", slam_method="mope")
+MEMORYLESS = MethodSpec("memoryless", "Memoryless baseline", "slam", preset="memoryless")
+MOPE = MethodSpec("mope", "MoPe", "slam", preset="mope")
 
 
 def ablation_method(row: str) -> MethodSpec:
-    return MethodSpec(f"abl-{row}", ABLATION_LABELS[row], "slam", ablation=row)
+    from mope.slam.config import ABLATION_ROWS
+
+    return MethodSpec(f"abl-{row}", ABLATION_LABELS[row], "slam", preset=ABLATION_ROWS[row])
 
 
 def tau_method(tau: float) -> MethodSpec:
@@ -255,14 +256,14 @@ def real_sequences(dataset: str, paths, profile: Profile) -> list[SequenceSpec]:
 
 
 def slam_api():
-    """(SlamConfig, ablation_preset, apply_overrides, run_slam) from mope.slam (its package
-    exports, or the modules that define them)."""
+    """(preset_config, apply_overrides, run_slam) from mope.slam (its package exports, or the
+    modules that define them)."""
     try:
-        from mope.slam import SlamConfig, ablation_preset, apply_overrides, run_slam
+        from mope.slam import apply_overrides, preset_config, run_slam
     except ImportError:
         from mope.slam.api import run_slam
-        from mope.slam.config import SlamConfig, ablation_preset, apply_overrides
-    return SlamConfig, ablation_preset, apply_overrides, run_slam
+        from mope.slam.config import apply_overrides, preset_config
+    return preset_config, apply_overrides, run_slam
 
 
 def _resize_pixels(spec: RunSpec) -> tuple[int, int] | None:
@@ -278,33 +279,34 @@ def _resize_pixels(spec: RunSpec) -> tuple[int, int] | None:
 
 
 def slam_config_for(spec: RunSpec, pixels: bool = True):
-    """The SlamConfig a slam run uses (method, ablation row, overrides, seed, data options).
-    ``pixels=False``: without the resize in pixels, which needs the data's native size (for
-    comparing configs before the data is read; the resize factor is part of the sequence)."""
-    SlamConfig, ablation_preset, apply_overrides, _ = slam_api()
+    """The SlamConfig a slam run uses: the method's preset with the run's seed and data options,
+    the bench-wide overrides, then the method's own. ``pixels=False``: without the resize in
+    pixels, which needs the data's native size (for comparing configs before the data is read;
+    the resize factor is part of the sequence)."""
+    preset_config, apply_overrides, _ = slam_api()
 
     m = spec.method
-    cfg = SlamConfig(method=m.slam_method, device=spec.device, seed=spec.seed,
-                     depth_source=spec.depth_source, max_frames=spec.sequence.max_frames,
-                     resize=_resize_pixels(spec) if pixels else None)
+    cfg = replace(preset_config(m.preset), device=spec.device, seed=spec.seed,
+                  depth_source=spec.depth_source, max_frames=spec.sequence.max_frames,
+                  resize=_resize_pixels(spec) if pixels else None)
     if spec.slam_overrides:
         cfg = apply_overrides(cfg, dict(spec.slam_overrides))
-    if m.ablation is not None:
-        cfg = replace(cfg, ablation=ablation_preset(m.ablation))
     if m.overrides:
         cfg = apply_overrides(cfg, dict(m.overrides))
     return cfg
 
 
-def _resolved_config_json(spec: RunSpec) -> str | None:
-    """JSON of the resolved SlamConfig, or None when mope.slam is not importable (then nothing
-    is shared and every variant runs)."""
+def _config_json(spec: RunSpec) -> str | None:
+    """JSON of the run's complete SlamConfig without its preset's name (the same settings under
+    two names are one run), or None when mope.slam is not importable (then nothing is shared
+    and every variant runs)."""
     try:
-        from mope.slam.config import config_to_dict, resolve
+        from mope.slam.config import config_to_dict
     except ImportError:
         return None
-    return json.dumps(config_to_dict(resolve(slam_config_for(spec, pixels=False))),
-                      sort_keys=True)
+    d = config_to_dict(slam_config_for(spec, pixels=False))
+    d.pop("preset")
+    return json.dumps(d, sort_keys=True)
 
 
 # --------------------------------------------------------------------------- the suite
@@ -327,7 +329,8 @@ class SuiteOptions:
     device: str = "auto"
     depth_source: str = "sensor"
     slam_overrides: tuple = ()
-    """((dotted key, value), ...) applied to every SLAM run, e.g. (("mapping.iterations", 10),)."""
+    """((dotted key, value), ...) applied to every SLAM run on top of its preset (before the
+    method's own overrides), e.g. (("mapping.iterations", 10),)."""
 
 
 def build_suite(run_dir: Path, opts: SuiteOptions, data_cache: Path | None = None) -> Suite:
@@ -337,8 +340,8 @@ def build_suite(run_dir: Path, opts: SuiteOptions, data_cache: Path | None = Non
         raise ConfigError(f"unknown SLAM method(s) {bad}; valid: mope, memoryless")
     if opts.slam_overrides:
         try:
-            _SlamConfig, _, apply_overrides, _ = slam_api()
-            apply_overrides(_SlamConfig(), dict(opts.slam_overrides))
+            preset_config, apply_overrides, _ = slam_api()
+            apply_overrides(preset_config("mope"), dict(opts.slam_overrides))
         except ImportError:
             pass  # mope.slam absent: the SLAM runs will fail and say so
     bad = [t for t in opts.tables if t not in TABLES]
@@ -370,11 +373,11 @@ def build_suite(run_dir: Path, opts: SuiteOptions, data_cache: Path | None = Non
     layout: dict = {}
     cv_methods = [opencv_method(v) for v in opts.odometry] + [opencv_method(v, True) for v in opts.odometry]
 
-    cfg_json: dict[str, str | None] = {}  # out_dir -> resolved SlamConfig JSON (cached)
+    cfg_json: dict[str, str | None] = {}  # out_dir -> its SlamConfig as JSON (cached)
 
     def add(seq: SequenceSpec, method: MethodSpec, seeds) -> str:
         """Add the runs of (seq, method) over seeds; returns the method folder that serves them:
-        an earlier method whose resolved config is identical on every seed, else this one."""
+        an earlier method whose config is identical on every seed, else this one."""
         use_seeds = [seeds[0]] if (method.deterministic and not seq.synthetic) else seeds
         specs = [RunSpec(seq, method, seed, str(seq.data_dir(seed, cache)),
                          str(run_dir / "runs" / seq.name / method.name / f"seed{seed}"),
@@ -384,7 +387,7 @@ def build_suite(run_dir: Path, opts: SuiteOptions, data_cache: Path | None = Non
         if method.kind == "slam":
             twins = set()
             for spec in specs:
-                cj = cfg_json.setdefault(spec.out_dir, _resolved_config_json(spec))
+                cj = cfg_json.setdefault(spec.out_dir, _config_json(spec))
                 twin = next((r.method.name for r in runs.values() if cj is not None and r.sequence == seq
                              and r.seed == spec.seed and cfg_json.get(r.out_dir) == cj), None)
                 twins.add(twin)

@@ -11,14 +11,16 @@ Where each line of Algorithm 1 lives:
   * the per-frame order                                          -> system.System.process
 """
 
-from mope.slam.config import (AblationConfig, KeyframeConfig, MappingConfig, SlamConfig,
-                              TrackingConfig, ablation_preset, apply_overrides, config_from_dict,
-                              config_to_dict, load_config, resolve)
+from mope.slam.config import (ABLATION_ROWS, PRESETS, AblationConfig, KeyframeConfig,
+                              MappingConfig, SlamConfig, TrackingConfig, apply_overrides,
+                              config_from_dict, config_record, config_to_dict, load_config,
+                              preset_config)
 
 __all__ = [
-    "AblationConfig", "KeyframeConfig", "MappingConfig", "SlamConfig", "TrackingConfig",
-    "ablation_preset", "apply_overrides", "config_from_dict", "config_to_dict", "load_config",
-    "resolve", "System", "FrameResult", "GaussianMap", "run_slam",
+    "ABLATION_ROWS", "PRESETS", "AblationConfig", "KeyframeConfig", "MappingConfig",
+    "SlamConfig", "TrackingConfig", "apply_overrides", "config_from_dict", "config_record",
+    "config_to_dict", "load_config", "preset_config", "System", "FrameResult", "GaussianMap",
+    "run_slam",
 ]
 
 

@@ -15,7 +15,7 @@ from typing import Callable
 
 import numpy as np
 
-from mope.slam.config import SlamConfig, config_to_dict, resolve
+from mope.slam.config import SlamConfig, config_record
 from mope.slam.outputs import (MONOCULAR_MESSAGE, TrajectoryWriter, compute_metrics,
                                timing_summary, write_json, write_overlays)
 
@@ -102,7 +102,7 @@ def run_slam(data: Path, out: Path, cfg: SlamConfig, progress: bool = True,
     from mope.slam.runfolder import RunInterrupted, RunRecord, StopOnSignal, prepare_out
     from mope.slam.system import System, pick_device
 
-    cfg, prior_off = _without_missing_prior(resolve(cfg))
+    cfg, prior_off = _without_missing_prior(cfg)
     out = Path(out)
     seq = open_for_slam(Path(data), cfg, intrinsics, fps)
     if not seq.has_depth and cfg.depth_model is None:
@@ -113,10 +113,10 @@ def run_slam(data: Path, out: Path, cfg: SlamConfig, progress: bool = True,
     out.mkdir(parents=True, exist_ok=True)
     record = RunRecord(out, Path(data), command, str(pick_device(cfg.device)))
     (out / "images").mkdir(exist_ok=True)
-    write_json(out / "config.json", config_to_dict(cfg))
+    write_json(out / "config.json", config_record(cfg))
     t_load = time.perf_counter()
     if progress:  # a first run builds the C++ kernels here (~1 min), later ones load them
-        print(f"mope run ({cfg.method}): loading models and kernels ...", file=sys.stderr,
+        print(f"mope run ({cfg.preset}): loading models and kernels ...", file=sys.stderr,
               flush=True)
     try:
         system = System(cfg, seq.intrinsics)
@@ -124,7 +124,7 @@ def run_slam(data: Path, out: Path, cfg: SlamConfig, progress: bool = True,
         record.update(state="failed", error=f"{type(e).__name__}: {e}")
         raise
     if progress:
-        print(f"mope run ({cfg.method}): ready in {time.perf_counter() - t_load:.1f} s",
+        print(f"mope run ({cfg.preset}): ready in {time.perf_counter() - t_load:.1f} s",
               file=sys.stderr, flush=True)
     n = len(seq)
     k = max(1, cfg.num_overlay_frames)
@@ -134,7 +134,7 @@ def run_slam(data: Path, out: Path, cfg: SlamConfig, progress: bool = True,
     bar = None
     if progress:
         from tqdm import tqdm
-        bar = tqdm(total=n, unit="frame", desc=f"mope run ({cfg.method})", dynamic_ncols=True)
+        bar = tqdm(total=n, unit="frame", desc=f"mope run ({cfg.preset})", dynamic_ncols=True)
     finish_ms = None
     t_start = time.perf_counter()
     metrics: dict = {}
@@ -179,7 +179,7 @@ def run_slam(data: Path, out: Path, cfg: SlamConfig, progress: bool = True,
                     break
             if stop.signum is None:
                 if bar is not None:
-                    bar.set_description(f"mope run ({cfg.method}): final refinement")
+                    bar.set_description(f"mope run ({cfg.preset}): final refinement")
                 finish_ms = system.finish()["ms"]
                 completed = True
                 state = "completed"

@@ -1,9 +1,10 @@
 """``mope run`` and ``mope demo``.
 
-``mope run --data DIR --method {mope,memoryless} --out DIR [--config FILE] [overrides]``:
-overrides are tyro's nested flags of SlamConfig, e.g. ``--permanence.tau-ins 0.5``,
-``--mapping.iterations 30``, ``--ablation.opacity-decay False``. Values from ``--config FILE``
-(JSON, or YAML with pyyaml) are the defaults the flags override.
+``mope run --data DIR --out DIR [--preset NAME] [--config FILE] [overrides]``: the preset
+(``mope.slam.config.PRESETS``: mope, memoryless, the ablation rows) is the complete config the
+rest overrides; ``--config FILE`` (JSON, or YAML with pyyaml; a run's config.json too) overrides
+the preset, and tyro's nested flags of SlamConfig override both, e.g.
+``--permanence.tau-ins 0.5``, ``--mapping.iterations 30``, ``--ablation.opacity-decay False``.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated
 
-from mope.slam.config import SlamConfig, load_config
+from mope.slam.config import SlamConfig, load_config, preset_config
 
 
 @dataclass
@@ -32,7 +33,7 @@ class RunArgs:
     out: Path
     """Output folder."""
     config: Path | None = None
-    """Config file (JSON / YAML) whose values the flags below override."""
+    """Config file (JSON / YAML, or a run's config.json) between the preset and the flags."""
     progress: bool = True
     """Show a progress bar."""
     intrinsics: str | None = None
@@ -45,7 +46,7 @@ class RunArgs:
     """Replace what an earlier run wrote in --out (only the files a run writes), whatever input
     it ran on, or write into a non-empty folder that holds no run."""
     slam: SlamConfig = field(default_factory=SlamConfig)
-    """The system's configuration (flags without a prefix, e.g. --method, --permanence.tau-ins)."""
+    """The system's configuration (flags without a prefix, e.g. --preset, --permanence.tau-ins)."""
 
 
 def _parse_run(argv: list[str]) -> RunArgs:
@@ -53,13 +54,7 @@ def _parse_run(argv: list[str]) -> RunArgs:
 
     from mope.errors import deferred_checks, recheck
 
-    # --config FILE first: its values become the defaults of every flag
-    base = SlamConfig()
-    for i, a in enumerate(argv):
-        if a == "--config" and i + 1 < len(argv):
-            base = load_config(Path(argv[i + 1]))
-        elif a.startswith("--config="):
-            base = load_config(Path(a.split("=", 1)[1]))
+    base = _base_config(argv)
     # the config's booleans take an explicit value (--ablation.opacity-decay False), as in its
     # config files; the run's own switches are flags (--no-progress, --verbose), as elsewhere
     spec = Annotated[SlamConfig, tyro.conf.arg(name=""), tyro.conf.FlagConversionOff]
@@ -87,6 +82,29 @@ def _parse_run(argv: list[str]) -> RunArgs:
     recheck(a.slam)
     return RunArgs(a.data, a.out, a.config, a.progress, a.intrinsics, a.fps, a.verbose,
                    a.overwrite, a.slam)
+
+
+def _base_config(argv: list[str]) -> SlamConfig:
+    """The config the flags of ``mope run`` override: the preset (``--preset``, else the one
+    that ``--config FILE`` names, else mope) with the file's values on top. Read by a parser of
+    these two options alone, before the full parser, whose defaults they are."""
+    import argparse
+
+    from mope.errors import ConfigError
+
+    pre = argparse.ArgumentParser(add_help=False, allow_abbrev=False, exit_on_error=False)
+    for name in ("--preset", "--config", "--method"):
+        pre.add_argument(name)
+    try:
+        known, _ = pre.parse_known_args(argv)
+    except argparse.ArgumentError as e:
+        raise ConfigError(f"{e}") from None
+    if known.method is not None:
+        raise ConfigError("--method is now --preset (mope, memoryless or an ablation row: "
+                          "`mope run --help` lists them)")
+    if known.config is not None:
+        return load_config(Path(known.config), preset=known.preset)
+    return preset_config(known.preset) if known.preset is not None else SlamConfig()
 
 
 def split_slam_flags(argv: list[str]) -> tuple[list[str], dict]:
@@ -161,7 +179,8 @@ def _doc(name: str) -> str:
     return {"data": "Sequence folder (TUM format, Bonn, Wild-SLAM MoCap or iPhone, image folder) "
                     "or video file.",
             "out": "Output folder.",
-            "config": "Config file (JSON / YAML) whose values the other flags override.",
+            "config": "Config file (JSON / YAML, or a run's config.json): its values override "
+                      "the preset's, the other flags override both.",
             "progress": "Show a progress bar.",
             "intrinsics": "Camera of an image folder or video (or to override a folder's): an "
                           "intrinsics file ('fx fy cx cy width height [k1 k2 p1 p2 [k3]]'), a "
@@ -203,7 +222,7 @@ def run_main(argv: list[str] | None = None) -> int:
         print(f"mope run: error: {describe(e)}", file=sys.stderr)
         return 2
     m, t = res["metrics"], res["timing"]
-    print(_summary(args.slam.method, m, t))
+    print(_summary(args.slam.preset, m, t))
     print(f"outputs in {args.out} (images in {Path(args.out) / 'images'})")
     lost, frames = t.get("lost_frames", 0), t.get("frames", 0)
     if frames and lost * 2 > frames:
@@ -218,8 +237,8 @@ def _fmt(x, scale: float = 1.0, nd: int = 2) -> str:
     return "n/a" if x is None else f"{x * scale:.{nd}f}"
 
 
-def _summary(method: str, m: dict, t: dict) -> str:
-    return (f"{method}: ATE {_fmt(m.get('ate_rmse_m'), 100)} cm, ghost PSNR "
+def _summary(preset: str, m: dict, t: dict) -> str:
+    return (f"{preset}: ATE {_fmt(m.get('ate_rmse_m'), 100)} cm, ghost PSNR "
             f"{_fmt(m.get('ghost_psnr_db'))} dB, bg PSNR {_fmt(m.get('bg_psnr_db'))} dB, "
             f"{m.get('num_gaussians')} Gaussians, {t.get('lost_frames', 0)} of "
             f"{t.get('frames', 0)} frames lost, {_fmt(t['ms_per_frame']['total'], 1, 0)} ms/frame")
@@ -322,10 +341,10 @@ def _demo(a: DemoArgs, argv: list[str]) -> int:
     methods = ("mope", "memoryless")
     # both run in this process, one after the other: a short untimed run of each first, so
     # that the ms/frame column compares the methods and not who ran first
-    warm_up(data, a.out / "warmup", [SlamConfig(method=m) for m in methods], a.warmup_frames,
+    warm_up(data, a.out / "warmup", [preset_config(m) for m in methods], a.warmup_frames,
             overwrite=a.overwrite)
     for method in methods:
-        cfg = SlamConfig(method=method)
+        cfg = preset_config(method)
         res = run_slam(data, a.out / method, cfg, progress=a.progress,
                        overwrite=a.overwrite, command=["mope", "demo", *argv],
                        overwrite_flag="--overwrite")

@@ -1,29 +1,27 @@
 """Every tunable number of the SLAM system, as one nested dataclass (tyro-friendly).
 
-Method presets (``SlamConfig.method``):
+Presets (``PRESETS``, ``preset_config(name)``) are complete configs, one per method the paper
+compares; ``mope run --preset NAME`` starts from one and flags or a config file override fields
+on top:
 
-* ``mope`` — the paper's full system: temporal fusion, semantic prior (when enabled), insertion
-  gating and opacity decay, each switchable through ``ablation``;
-* ``memoryless`` — the WildGS-SLAM-like baseline the paper compares against: the same tracker,
-  mapper and uncertainty model with p_t = m_t (``PermanenceConfig.memoryless``) and none of MoPe's
-  components: no semantic prior (WildGS-SLAM has none; m_t = d_unc), no insertion gate (every
-  valid-depth pixel may become a Gaussian, as in WildGS-SLAM) and no opacity decay. These are the
-  rows the paper's ablation adds on top of temporal fusion, and the gate is what keeps MoPe's map
-  smaller than the baseline's (the paper's runtime/memory claim). The uncertainty weights w_t
-  still act in tracking and mapping.
+* ``mope`` (the defaults) — the paper's full system: temporal fusion, semantic prior, insertion
+  gating and opacity decay;
+* ``memoryless`` — the WildGS-SLAM-like baseline: the same tracker, mapper and uncertainty model
+  with p_t = m_t (``permanence.memoryless``) and none of MoPe's components (no semantic prior,
+  no insertion gate, no opacity decay); the uncertainty weights w_t still act;
+* the rows of the paper's ablation table (``ABLATION_ROWS``): ``temporal_fusion``,
+  ``tf_semantic``, ``tf_gating``, ``tf_decay`` (temporal fusion plus one component; the row
+  "full" is ``mope``) and ``no_memory`` (the full system with p_t = m_t: the memory alone off).
 
-To isolate the memory alone, switch only temporal fusion off on the full system
-(``ablation.temporal_fusion=false`` with method ``mope``, the ablation row ``no_memory``): p_t =
-m_t while the semantic prior, gate and decay stay as configured.
-
-``resolve(cfg)`` turns the method and the ablation switches into the settings the parts read
-(e.g. ``permanence.memoryless``; for monocular depth ``tracking.depth_weight`` from
-``mono.tracking_depth_weight``); the system always runs a resolved config.
+A config carries the name of its preset (``SlamConfig.preset``); a run's ``config.json``
+(``config_record``) holds that name, the fields that differ from it and the whole config, and
+reading it back (``load_config``) refuses a file whose preset no longer gives those values.
+No setting is derived from another inside the config; the one rule that picks between two
+fields is ``tracking_settings`` (monocular depth: ``mono.tracking_depth_weight``).
 """
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import json
 import typing
@@ -49,41 +47,24 @@ MAX_ITERATIONS = 10000
 
 @dataclass
 class AblationConfig:
-    """The switches of the paper's ablation table (Table "progressive ablation")."""
+    """Switches of the ablation table's components (temporal fusion is ``permanence.memoryless``)."""
 
-    temporal_fusion: bool = True
-    """Temporal fusion (the paper's Motion Permanence, L_t from L~_{t-1->t}); off: p_t = m_t."""
     semantic_prior: bool = True
     """Semantic prior d_t^sem / M_t^sem from the person segmenter (``SlamConfig.semantic``)."""
     insertion_gating: bool = True
-    """Fail-closed insertion gate M_t^keep = 1[max(p_t, eta M_sem) < tau_ins] + skip rule; off:
-    every valid-depth pixel may be inserted (the posterior still weights the losses)."""
+    """Fail-closed insertion gate M_t^keep = 1[max(p_t, eta M_sem) < tau_ins]; off: insert everywhere."""
     opacity_decay: bool = True
     """Gaussian-level post-cleanup alpha_i <- max(rho alpha_i, alpha_min) on candidates."""
 
     def __post_init__(self) -> None:
         check_fields(self, "ablation", {f: FLAG for f in (
-            "temporal_fusion", "semantic_prior", "insertion_gating", "opacity_decay")})
+            "semantic_prior", "insertion_gating", "opacity_decay")})
 
 
-ABLATION_ROWS = ("temporal_fusion", "tf_semantic", "tf_gating", "tf_decay", "full", "no_memory")
-
-
-def ablation_preset(name: str) -> AblationConfig:
-    """The five rows of the paper's ablation table: temporal fusion only; TF + semantic prior;
-    TF + insertion gating; TF + opacity decay; full. Plus ``no_memory``: the full system with
-    temporal fusion off (p_t = m_t), which isolates Motion Permanence itself."""
-    rows = {
-        "temporal_fusion": AblationConfig(True, False, False, False),
-        "tf_semantic": AblationConfig(True, True, False, False),
-        "tf_gating": AblationConfig(True, False, True, False),
-        "tf_decay": AblationConfig(True, False, False, True),
-        "full": AblationConfig(True, True, True, True),
-        "no_memory": AblationConfig(False, True, True, True),
-    }
-    if name not in rows:
-        raise ConfigError(f"unknown ablation row {name!r}; valid: {list(rows)}")
-    return rows[name]
+#: names of the presets (``PRESETS``), in the order ``mope config dump`` and the help list them
+PresetName = Literal["mope", "memoryless", "temporal_fusion", "tf_semantic", "tf_gating",
+                     "tf_decay", "no_memory"]
+PRESET_NAMES: tuple[str, ...] = typing.get_args(PresetName)
 
 
 @dataclass
@@ -338,8 +319,8 @@ class MappingConfig:
 class SlamConfig:
     """The whole system. ``mope run --config FILE`` reads it (JSON/YAML); flags override."""
 
-    method: Literal["mope", "memoryless"] = "mope"
-    """mope: Motion Permanence on; memoryless: p_t = m_t (WildGS-SLAM-like baseline)."""
+    preset: PresetName = "mope"
+    """Preset the settings start from (``mope run --preset``): mope, memoryless or an ablation row."""
     device: Literal["auto", "cpu", "cuda"] = "auto"
     """Where every tensor lives; auto: cuda when available, else cpu."""
     render_backend: Literal["auto", "reference", "cpu", "cuda"] = "auto"
@@ -407,7 +388,7 @@ class SlamConfig:
                  for name, cls in part.items()}
         check_fields(self, "", {
             **rules,
-            "method": choice("mope", "memoryless"), "device": choice("auto", "cpu", "cuda"),
+            "preset": choice(*PRESET_NAMES), "device": choice("auto", "cpu", "cuda"),
             "render_backend": choice("auto", "reference", "cpu", "cuda"),
             "seed": count(0, 2**63 - 1), "depth_source": choice("sensor", "prior"),
             "depth_prior": TEXT, "max_frames": count(1, none=True), "stride": count(1, 10000),
@@ -425,23 +406,78 @@ class SlamConfig:
                            "(width, height) with each in [8, 16384]", none=True)})
 
 
-def resolve(cfg: SlamConfig) -> SlamConfig:
-    """A copy with the method preset and ablation switches applied to the parts' configs.
+# ------------------------------------------------------------------ presets
 
-    p_t = m_t <=> method == "memoryless" or ablation.temporal_fusion is False. The memoryless
-    method (the WildGS-SLAM-like baseline) also switches every other MoPe component off, whatever
-    ``ablation`` says; ``ablation.temporal_fusion=false`` on method mope switches off the memory
-    alone."""
-    out = copy.deepcopy(cfg)
-    if cfg.method == "memoryless":
-        out.ablation = AblationConfig(temporal_fusion=False, semantic_prior=False,
-                                      insertion_gating=False, opacity_decay=False)
-    memoryless = not out.ablation.temporal_fusion
-    out.permanence = dataclasses.replace(out.permanence, memoryless=memoryless)
-    if is_monocular(out) and out.mono.tracking_depth_weight is not None:
-        out.tracking = dataclasses.replace(out.tracking,
-                                           depth_weight=out.mono.tracking_depth_weight)
+
+def _preset(name: str, *, semantic_prior: bool = True, insertion_gating: bool = True,
+            opacity_decay: bool = True, memoryless: bool = False) -> SlamConfig:
+    return SlamConfig(preset=name, permanence=PermanenceConfig(memoryless=memoryless),
+                      ablation=AblationConfig(semantic_prior, insertion_gating, opacity_decay))
+
+
+#: every preset as a complete config; the keys are PRESET_NAMES
+PRESETS: dict[str, typing.Callable[[], SlamConfig]] = {
+    "mope": SlamConfig,
+    # the baseline inserts everywhere, as WildGS-SLAM does: the gate is what keeps MoPe's map
+    # smaller (the paper's runtime/memory claim), so it is not part of the comparison's baseline
+    "memoryless": lambda: _preset("memoryless", semantic_prior=False, insertion_gating=False,
+                                  opacity_decay=False, memoryless=True),
+    "temporal_fusion": lambda: _preset("temporal_fusion", semantic_prior=False,
+                                       insertion_gating=False, opacity_decay=False),
+    "tf_semantic": lambda: _preset("tf_semantic", insertion_gating=False, opacity_decay=False),
+    "tf_gating": lambda: _preset("tf_gating", semantic_prior=False, opacity_decay=False),
+    "tf_decay": lambda: _preset("tf_decay", semantic_prior=False, insertion_gating=False),
+    "no_memory": lambda: _preset("no_memory", memoryless=True),
+}
+assert tuple(PRESETS) == PRESET_NAMES
+
+#: the rows of the paper's ablation table (in its order) -> the preset each runs; "full" is the
+#: whole system, and ``no_memory`` (not in the paper) isolates Motion Permanence itself
+ABLATION_ROWS: dict[str, str] = {
+    "temporal_fusion": "temporal_fusion", "tf_semantic": "tf_semantic", "tf_gating": "tf_gating",
+    "tf_decay": "tf_decay", "full": "mope", "no_memory": "no_memory"}
+
+
+def preset_config(name: str, overrides: dict | None = None) -> SlamConfig:
+    """The complete config of preset ``name``, with dotted ``overrides`` (``apply_overrides``)
+    on top. An unknown name is a ConfigError listing the presets."""
+    if not isinstance(name, str) or name not in PRESETS:
+        raise ConfigError(f"config: unknown preset {name!r}; valid: {list(PRESETS)}")
+    cfg = PRESETS[name]()
+    return apply_overrides(cfg, overrides) if overrides else cfg
+
+
+def config_overrides(cfg: SlamConfig) -> dict:
+    """``{dotted key: value}`` of every field where ``cfg`` differs from its preset."""
+    return _dotted_diff(config_to_dict(cfg), config_to_dict(preset_config(cfg.preset)))
+
+
+def _dotted_diff(new: dict, old: dict, prefix: str = "") -> dict:
+    out: dict = {}
+    for k in sorted(set(new) | set(old)):
+        a, b = new.get(k, _ABSENT), old.get(k, _ABSENT)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out.update(_dotted_diff(a, b, prefix + k + "."))
+        elif a != b and prefix + k != "preset":
+            out[prefix + k] = a
     return out
+
+
+class _Absent:
+    def __repr__(self) -> str:
+        return "absent"
+
+
+_ABSENT = _Absent()
+
+
+def tracking_settings(cfg: SlamConfig) -> TrackingConfig:
+    """The tracker's settings of a run: ``cfg.tracking``, except that on monocular depth
+    (``is_monocular``) the depth-term weight is ``mono.tracking_depth_weight`` unless that is
+    None. Both fields stay as given in the config (and its config.json)."""
+    if is_monocular(cfg) and cfg.mono.tracking_depth_weight is not None:
+        return dataclasses.replace(cfg.tracking, depth_weight=cfg.mono.tracking_depth_weight)
+    return cfg.tracking
 
 
 def is_monocular(cfg: SlamConfig) -> bool:
@@ -523,8 +559,17 @@ def _from_dict(cls, d: dict, prefix: str = ""):
 
 
 def config_from_dict(d: dict, base: SlamConfig | None = None) -> SlamConfig:
-    """SlamConfig from a (possibly partial) nested dict; missing keys keep ``base``'s values."""
-    merged = config_to_dict(base if base is not None else SlamConfig())
+    """SlamConfig from a (possibly partial) nested dict; missing keys keep ``base``'s values.
+    A top-level ``preset`` key names the preset the other keys apply to: without ``base`` that
+    preset is the base; with a ``base`` of another preset it is a ConfigError (a preset is where
+    the settings start, not a setting of its own)."""
+    name = d.get("preset")
+    if base is None:
+        base = SlamConfig() if name is None else preset_config(name)
+    if name is not None and name != base.preset:
+        raise ConfigError(f"config: preset {name!r} differs from the preset the settings start "
+                          f"from ({base.preset!r}); name the preset once")
+    merged = config_to_dict(base)
     _merge(merged, d, "")
     return _from_dict(SlamConfig, merged)
 
@@ -533,6 +578,11 @@ def config_from_dict(d: dict, base: SlamConfig | None = None) -> SlamConfig:
 RENAMED_KEYS = {
     "tracking.huber": "tracking.robust_scale (the Huber kernel is tracking.robust_kernel: huber; "
                       "the default is now cauchy)",
+    "method": "preset (mope run --preset NAME; a preset sets every field of its method)",
+    "ablation.temporal_fusion": "permanence.memoryless (its negation: temporal fusion off is "
+                                "memoryless true)",
+    "semantic.sem_floor": "permanence.sem_floor (the d_sem floor; the semantic section's copy "
+                          "was never read)",
 }
 
 
@@ -581,8 +631,12 @@ def parse_overrides(items) -> dict:
     return out
 
 
-def load_config(path: Path, base: SlamConfig | None = None) -> SlamConfig:
-    """Read a config FILE (.json, or .yaml/.yml when pyyaml is installed). Every problem is a
+def load_config(path: Path, preset: str | None = None) -> SlamConfig:
+    """Read a config FILE (.json, or .yaml/.yml when pyyaml is installed): either settings (a
+    nested mapping of fields, optionally with a top-level ``preset``; the others apply on top
+    of it) or a run's config.json (``config_record``: rebuilt from its preset and overrides,
+    and refused when that no longer gives the config the run recorded). ``preset``: the preset
+    asked for (``--preset``); a file that names another is refused. Every problem is a
     ConfigError naming the file: missing, unreadable, not UTF-8, invalid JSON / YAML (YAML's
     python tags included: only plain data is read), unknown keys, values out of range."""
     path = Path(path)
@@ -616,11 +670,52 @@ def load_config(path: Path, base: SlamConfig | None = None) -> SlamConfig:
             raise ConfigError(f"config file {path}:{e.lineno}: invalid JSON ({e.msg})") from None
     if not isinstance(data, dict):
         raise ConfigError(f"config file {path}: the top level must be a mapping")
+    named = data.get("preset")
+    if preset is not None and named is not None and named != preset:
+        raise ConfigError(f"config file {path}: its preset is {named!r}, not {preset!r} as "
+                          f"asked (--preset); name the preset once")
     try:
-        return config_from_dict(data, base=base)
+        if "resolved" in data:
+            return config_from_record(data)
+        return config_from_dict(data, base=None if preset is None else preset_config(preset))
     except ValueError as e:
         raise ConfigError(f"config file {path}: {e}") from None
 
 
+def config_record(cfg: SlamConfig) -> dict:
+    """What a run's config.json holds: ``{"preset": name, "overrides": {dotted key: value} of
+    the fields that differ from the preset, "resolved": every field}``."""
+    return {"preset": cfg.preset, "overrides": config_overrides(cfg),
+            "resolved": config_to_dict(cfg)}
+
+
+def config_from_record(record: dict) -> SlamConfig:
+    """The config of a ``config_record``: its preset with its overrides, which must give its
+    ``resolved`` fields; a ConfigError names the first field that differs (the preset or a
+    default changed since the record was written)."""
+    if set(record) != {"preset", "overrides", "resolved"} or \
+            not isinstance(record["overrides"], dict) or not isinstance(record["resolved"], dict):
+        raise ConfigError("config: a run record has exactly the keys preset, overrides "
+                          "(a mapping) and resolved (a mapping)")
+    cfg = preset_config(record["preset"], record["overrides"])
+    diff = _dotted_diff(record["resolved"], config_to_dict(cfg))
+    if diff:
+        key = next(iter(diff))
+        now = _lookup(config_to_dict(cfg), key)
+        raise ConfigError(
+            f"config: preset {record['preset']!r} with the recorded overrides now gives {key} = "
+            f"{now!r}, the run recorded {diff[key]!r} ({len(diff)} field(s) differ: the preset or "
+            f"a default changed since); to rerun the recorded values use the record's "
+            f"\"resolved\" mapping as the config file")
+    return cfg
+
+
+def _lookup(d: dict, key: str):
+    for part in key.split("."):
+        d = d.get(part, _ABSENT) if isinstance(d, dict) else _ABSENT
+    return d
+
+
 def save_config(cfg: SlamConfig, path: Path) -> None:
-    Path(path).write_text(json.dumps(config_to_dict(cfg), indent=2) + "\n")
+    """Write ``config_record(cfg)`` as JSON (what ``load_config`` reads back as ``cfg``)."""
+    Path(path).write_text(json.dumps(config_record(cfg), indent=2) + "\n")

@@ -1,6 +1,6 @@
 """``mope config dump``: a complete, commented config file of a preset.
 
-    mope config dump [--preset mope|memoryless] [--out FILE.yaml]
+    mope config dump [--preset NAME] [--out FILE.yaml]
 
 Every field of :class:`mope.slam.config.SlamConfig`, nested as ``mope run --config FILE`` reads
 it, each with its one line of help as a comment. The help is the attribute docstring written
@@ -20,9 +20,7 @@ from dataclasses import fields, is_dataclass
 from functools import lru_cache
 from pathlib import Path
 
-from mope.slam.config import SlamConfig, resolve
-
-PRESETS = ("mope", "memoryless")
+from mope.slam.config import PRESETS, preset_config
 
 
 @lru_cache(maxsize=None)
@@ -77,12 +75,11 @@ def dump(cfg, indent: int = 0) -> list[str]:
 
 
 def dump_text(preset: str) -> str:
-    cfg = SlamConfig(method=preset)
+    """Every field of preset ``preset``, as ``mope run --config FILE`` reads it back."""
+    cfg = preset_config(preset)
     head = [f"# mope configuration, preset {preset!r} (mope config dump --preset {preset}).",
             "# Read by `mope run --config FILE`; flags given after it override its values.",
-            f"# `method: {preset}` switches the components of that method on or off whatever",
-            "# the ablation section says (docs/ARCHITECTURE.md)."]
-    resolve(cfg)  # the preset must resolve (a check, nothing else)
+            "# Every field is spelled out: editing one changes that field alone."]
     return "\n".join(head + dump(cfg)) + "\n"
 
 
@@ -96,13 +93,14 @@ def main(argv: list[str] | None = None) -> int:
         """Write a complete, commented config file of a preset (stdout without --out)."""
 
         preset: str = "mope"
-        """mope or memoryless."""
+        """The preset: mope, memoryless or an ablation row (temporal_fusion, tf_semantic, ...)."""
         out: Path | None = None
         """File to write (YAML); stdout when absent."""
 
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] != "dump":
-        print("usage: mope config dump [--preset mope|memoryless] [--out FILE.yaml]\n\n"
+        print("usage: mope config dump [--preset NAME] [--out FILE.yaml]\n\n"
+              f"Presets: {', '.join(PRESETS)}. "
               "Every setting with its help: `mope run --help-all`.", file=sys.stderr
               if argv and argv[0] not in ("-h", "--help") else sys.stdout)
         return 0 if argv and argv[0] in ("-h", "--help") else 2

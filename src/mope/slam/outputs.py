@@ -178,7 +178,7 @@ def compute_metrics(system, seq, est: dict[int, np.ndarray], timestamps: dict[in
 
     m: dict = {"num_gaussians": len(system.map), "frames": len(est),
                "keyframes": len(system.keyframes), "lost_frames": system.lost_frames,
-               "method": cfg.method, "mapping_stats": dict(system.mapper.stats)}
+               "method": cfg.preset, "mapping_stats": dict(system.mapper.stats)}
     depth_is_metric = cfg.depth_source == "sensor" and cfg.depth_prior is None and \
         cfg.depth_model is None
     align = "se3" if depth_is_metric else "sim3"
@@ -197,7 +197,7 @@ def compute_metrics(system, seq, est: dict[int, np.ndarray], timestamps: dict[in
             al = res["aligned"]
             plot_trajectory_views(al["timestamps"], al["est_xyz"], out / "images" / "trajectory.png",
                                   gt_xyz=al["gt_xyz"], up="z",
-                                  title=f"{cfg.method}: ATE {res['ate_rmse_m'] * 100:.2f} cm "
+                                  title=f"{cfg.preset}: ATE {res['ate_rmse_m'] * 100:.2f} cm "
                                         f"({align}, {res['pairs']} poses)")
             plotted = True
         except Exception as e:  # evo raises its own GeometryException on degenerate input
@@ -219,7 +219,7 @@ def compute_metrics(system, seq, est: dict[int, np.ndarray], timestamps: dict[in
         k = sorted(est)
         plot_trajectory_views([timestamps[i] for i in k], np.stack([est[i][:3, 3] for i in k]),
                               out / "images" / "trajectory.png", up="-y",
-                              title=f"{cfg.method}: estimated trajectory ({m['ate_error']})")
+                              title=f"{cfg.preset}: estimated trajectory ({m['ate_error']})")
 
     if getattr(system, "depth_source", None) is not None:
         m["depth_alignment"] = system.depth_source.summary()
@@ -229,7 +229,7 @@ def compute_metrics(system, seq, est: dict[int, np.ndarray], timestamps: dict[in
     kf_idx = {k.index for k in system.keyframes.keyframes}
     positions = sorted(set(range(0, len(est), max(cfg.eval_every, 1))) | (kf_idx & set(est))
                        | (set(sample_frames) & set(est)))
-    bar = tqdm(total=2 * len(positions), desc=f"mope run ({cfg.method}): evaluation",
+    bar = tqdm(total=2 * len(positions), desc=f"mope run ({cfg.preset}): evaluation",
                unit="frame", dynamic_ncols=True, disable=not progress or not positions)
     surface = _covered_surface(seq, positions, bar) if positions else None
     bar.total = bar.n + len(positions)  # the first pass may stop early (no ghost metric)

@@ -31,7 +31,7 @@ from mope.data import DataError, Frame, Intrinsics
 from mope.depth import make_depth_source
 from mope.errors import ConfigError
 from mope.permanence import (PosteriorState, measurement, semantic_evidence, tracking_weight)
-from mope.slam.config import SlamConfig, resolve
+from mope.slam.config import SlamConfig, tracking_settings
 from mope.render import RenderOutput
 from mope.slam.gaussians import EmptyRender, GaussianMap, render_map
 from mope.slam.keyframes import Keyframe, KeyframeDecision, KeyframeManager, decide_keyframe
@@ -211,7 +211,7 @@ class System:
                  device: torch.device | str | None = None) -> None:
         from mope.uncertainty import (UncertaintyModel, make_extractor, make_semantic_prior)
 
-        self.cfg = cfg = resolve(cfg)
+        self.cfg = cfg
         self.device = torch.device(device) if device is not None else pick_device(cfg.device)
         torch.manual_seed(cfg.seed)
         self.intr = intrinsics
@@ -236,11 +236,12 @@ class System:
         self.posterior = PosteriorState(cfg.permanence, self.cam.input.K, self.cam.input.h,
                                         self.cam.input.w, self.device)
         self.motion = ConstantVelocity()
-        self.tracker = Tracker(cfg.tracking)
+        tracking = tracking_settings(cfg)  # monocular depth: mono.tracking_depth_weight
+        self.tracker = Tracker(tracking)
         self.keyframes = KeyframeManager(cfg.keyframes)
         self.mapper = Mapper(self.map, self.uncertainty, self.cam.map.K, self.cam.map.w,
                              self.cam.map.h, cfg.mapping, cfg.permanence, cfg.ablation,
-                             self.backend, cfg.seed, cfg.tracking)
+                             self.backend, cfg.seed, tracking)
         self.frames = 0
         self.lost_frames = 0
         self.deferred_in_a_row = 0  # suspect frames in a row not made keyframes (defer_suspect)

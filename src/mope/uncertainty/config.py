@@ -233,10 +233,7 @@ class SemanticConfig:
     linger seeds 0-9 (alternating runs of mope with 0 and 10): 0.97x the frame time, within the
     machine's noise (per-pair ratios 0.86-1.14)."""
     sem_threshold: float = 0.35
-    """d_sem threshold on q: q > sem_threshold gives d_sem = sem_floor + (1 - sem_floor)
-    (q - sem_threshold) / (1 - sem_threshold), else 0."""
-    sem_floor: float = 0.70
-    """d_sem value just above the threshold."""
+    """person_check "components": the regions q > this that must hold a pose landmark."""
     mask_threshold: float = 0.5
     """M_sem = q > mask_threshold (the insertion mask)."""
 
@@ -249,5 +246,5 @@ class SemanticConfig:
             "mediapipe_model": choice(0, 1), "person_check": choice(*PERSON_CHECKS),
             "person_check_every": every, "person_search_every": every, "every": every,
             "prefetch_frames": count(0), "prior_nice": count(0, 19),
-            "sem_threshold": num(0, 1, hi_open=True), "sem_floor": num(0, 1),
+            "sem_threshold": num(0, 1, hi_open=True),
             "mask_threshold": num(0, 1)})
