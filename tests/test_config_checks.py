@@ -9,6 +9,7 @@ import math
 
 import pytest
 
+from mope.depth.config import MonoDepthConfig
 from mope.errors import ConfigError
 from mope.permanence.config import PermanenceConfig
 from mope.slam.config import (AblationConfig, KeyframeConfig, MappingConfig, SlamConfig,
@@ -17,7 +18,7 @@ from mope.uncertainty.config import SemanticConfig, UncertaintyConfig
 
 SECTIONS = {"tracking": TrackingConfig, "keyframes": KeyframeConfig, "mapping": MappingConfig,
             "permanence": PermanenceConfig, "uncertainty": UncertaintyConfig,
-            "semantic": SemanticConfig, "ablation": AblationConfig}
+            "semantic": SemanticConfig, "ablation": AblationConfig, "mono": MonoDepthConfig}
 
 
 def _numeric_fields():
@@ -53,6 +54,13 @@ def test_the_defaults_pass_and_every_field_has_a_rule():
     ("semantic.every", 0), ("tracking.iterations", [5, 20000]), ("stride", 0),
     ("eval_every", 0), ("resize", [0, 10]), ("keyframes.min_overlap", 2.0),
     ("mapping.iterations", 2.5), ("mapping.max_mapping_weight", 0.05),
+    # zero where it would mean "nothing" or "all" rather than a setting
+    ("tracking.iterations", [0, 0, 0]), ("mapping.insert_alpha", 0.0), ("num_overlay_frames", 0),
+    ("keyframes.translation", 0.0), ("tracking.max_rotation_jump_deg", 0.0),
+    ("tracking.residual_history", 0), ("uncertainty.train_iters", 0), ("mono.iterations", 0),
+    ("semantic.person_check_every", 0), ("semantic.every", -1), ("depth_scale", 0.0),
+    ("permanence.cleanup_min_obs", 0), ("permanence.rho", 1.0), ("mapping.lr_opacity", -0.01),
+    ("mono.std", [0.2, 0.0, 0.2]), ("permanence.c", 0.0), ("uncertainty.beta_min", 0.0),
 ])
 def test_out_of_range_values_are_refused_by_name(key, value):
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):

@@ -28,6 +28,38 @@ def test_every_setting_has_its_help():
     assert not missing, missing[:5]
 
 
+def test_every_field_help_is_one_line():
+    """Meaning, unit and symbol in one line; the reasons and measurements are in
+    docs/decisions.md, not in the help."""
+    import ast
+    import dataclasses
+    import inspect
+    import textwrap
+
+    from mope.depth.config import MonoDepthConfig
+    from mope.permanence.config import PermanenceConfig
+    from mope.slam import config as C
+    from mope.uncertainty.config import SemanticConfig, UncertaintyConfig
+
+    classes = [SlamConfig, C.AblationConfig, C.TrackingConfig, C.KeyframeConfig,
+               C.MappingConfig, PermanenceConfig, UncertaintyConfig, SemanticConfig,
+               MonoDepthConfig]
+    checked = 0
+    for cls in classes:
+        body = ast.parse(textwrap.dedent(inspect.getsource(cls))).body[0].body
+        docs = {node.target.id: nxt for node, nxt in zip(body, body[1:])
+                if isinstance(node, ast.AnnAssign) and isinstance(nxt, ast.Expr)
+                and isinstance(nxt.value, ast.Constant)}
+        for f in dataclasses.fields(cls):
+            where = f"{cls.__name__}.{f.name}"
+            assert f.name in docs, f"{where} has no help"
+            text = docs[f.name].value.value
+            assert "\n" not in text and len(text) <= 100, where
+            assert "measured" not in text.lower(), where
+            checked += 1
+    assert checked > 180
+
+
 def test_bad_preset_is_one_line(capsys):
     assert main(["config", "dump", "--preset", "wild"]) == 2
     assert "--preset must be one of" in capsys.readouterr().err

@@ -18,8 +18,7 @@ class MonoDepthConfig:
     std: tuple[float, float, float] = (0.229, 0.224, 0.225)
     """Per-channel std the RGB input is divided by after the mean (ImageNet)."""
     input_size: int = 518
-    """Models with a dynamic input size: the shorter image side fed to the network (aspect
-    kept, each side rounded to ``multiple_of``; 518 is Depth Anything V2's size)."""
+    """Dynamic-size models: the shorter image side fed to the network (px; 518: DA-V2)."""
     multiple_of: int = 14
     """Dynamic input sizes are rounded to a multiple of this (the ViT patch size, 14)."""
     threads: int = 0
@@ -33,29 +32,21 @@ class MonoDepthConfig:
     iterations: int = 8
     """IRLS iterations of the alignment."""
     trim_fraction: float = 0.6
-    """Without a previous solution the IRLS starts from a trimmed least-squares fit that keeps
-    this fraction of the pixels with the smallest residuals."""
+    """Without a previous (s, t): the IRLS starts from a trimmed fit keeping this pixel fraction."""
     prior_weight: float = 0.1
-    """Stiffness of the pull of (s, t) toward the previous frame's solution, relative to the
-    data (the diagonal of the normalised normal matrix): 0.1 lets the data outweigh it 10:1."""
+    """Stiffness of the pull of (s, t) toward the previous frame's, relative to the data."""
     align_max_pixels: int = 5000
-    """The alignment uses at most about this many pixels (a regular grid subsample of the
-    render's; 160x120 at full density costs ~50 ms a frame, 80x60 ~10 ms)."""
+    """The alignment uses at most about this many pixels (a regular grid subsample)."""
     min_pixels: int = 50
     """Fewer usable pixels than this: the previous frame's (s, t) is kept."""
     disagree_rel: float = 0.15
-    """Aligned depth further than this fraction from the map's render, where the map is opaque
-    and believed static, is set invalid (0) for tracking and mapping (0: never)."""
+    """Aligned depth off the opaque static render by more than this fraction: invalid (0: off)."""
     max_depth: float = 10.0
     """Aligned depth beyond this (m), or a non-positive inverse depth, is invalid (0)."""
     tracking_depth_weight: float | None = 0.0
-    """Monocular runs: the tracker's depth-term weight (replaces tracking.depth_weight; None:
-    keep it). A network's depth is smooth and off by cm-level low-frequency errors that drag the
-    pose (static, 20 frames at 160x120, relative prior: ATE 6.4 cm at 1.0, 1.3 at 0.1, 0.6 at
-    0); with 0 the tracker aligns photometrically to the map, which the depth built."""
+    """Monocular runs: the tracker's depth-term weight lambda_D (None: tracking.depth_weight)."""
     metric_refine_scale: bool = False
-    """Metric models: fit a per-frame scale (no shift) to the map the same way; off: the
-    model's output is used as it is."""
+    """Metric models: fit a per-frame scale (no shift) to the map; off: the output as is."""
 
     def __post_init__(self) -> None:
         from mope.errors import FLAG, Rule, check_fields, count, num

@@ -15,53 +15,39 @@ class PermanenceConfig:
     w_min: float = 0.05
     """w_min: floor of the confidence weight w_t = clip(0.5 / beta_t^2, w_min, 1)."""
     sem_floor: float = 0.70
-    """d_sem floor: a person probability q above ``sem_threshold`` gives d_sem = sem_floor +
-    (1 - sem_floor) (q - sem_threshold) / (1 - sem_threshold), else 0."""
+    """d_sem just above sem_threshold: d_sem = f + (1 - f)(q - thr) / (1 - thr) for q > thr."""
     sem_threshold: float = 0.35
     """d_sem threshold on the person probability q (see ``sem_floor``)."""
     unc_support_alpha: float = 0.9
-    """The uncertainty evidence d_unc enters m_t only where the map, rendered at the predicted
-    pose, has opacity above this (where the uncertainty model is trained: its alpha_threshold);
-    0 = everywhere (the paper's form). See ``measurement``."""
+    """d_unc enters m_t only where the render at the predicted pose is this opaque (0: all)."""
 
     # --- fusion (paper eqs. L_t, p_t) ---------------------------------------
     fusion: str = "reference"
-    """"reference": prior score q = decay * p~ (warped posterior), L_t = clip(logit(P(q)) +
-    gain logit(P(m_t)), -c, c), p_t = clamp((sigmoid(L_t) - f) / (1 - 2f), 0, 1).
-    "paper": L_t = clip(L~_{t-1->t} + gamma logit(P(m_t)), -c, c), p_t = sigmoid(L_t)."""
+    """Fusion of L_t: "reference" (prior q = decay p~) or "paper" (L~ + gamma logit P(m_t))."""
     f: float = 0.15
-    """f: probability floor, P(s) = f + (1 - 2f) s keeps logit finite (bounded log-odds). The paper
-    form uses it on m_t too: the paper leaves logit(0) undefined and d_unc = 0 happens whenever
-    beta <= 0.5. f = 0 gives the raw logit (clamped at ``logit_eps``)."""
+    """f: probability floor of P(s) = f + (1 - 2f) s, which keeps logit finite (0: raw logit)."""
     gain: float = 1.0
     """gamma: measurement gain on logit(P(m_t))."""
     decay: float = 0.95
-    """decay: pulls the warped posterior toward static before it becomes the prior (reference form)."""
+    """Reference form: the warped posterior is multiplied by this before it becomes the prior."""
     c: float = 4.0
     """c: log-odds clip bound, L_t in [-c, c]."""
     logit_eps: float = 1e-6
-    """numerical clamp of probabilities into [eps, 1 - eps] before logit (only matters when f = 0)."""
+    """Probabilities are clamped into [eps, 1 - eps] before logit (matters only when f = 0)."""
     memoryless: bool = False
     """The memoryless baseline (WildGS-SLAM-like): p_t = m_t, no prior, no memory."""
 
     # --- warp (W(.; T_{t-1->t}, D_t)) --------------------------------------------------------------
     occlusion_rel: float = 0.05
-    """Occlusion test, relative part: a warped pixel is invalid when the previous frame's depth at
-    the projected location is nearer than the transformed point's depth z by more than
-    max(occlusion_rel * z, occlusion_abs). 5 % / 5 cm is above sensor noise of RGB-D depth at
-    1-3 m (TUM: ~1-2 %) yet far below a person's thickness in front of a wall."""
+    """Warp occlusion: previous depth nearer than z by over max(rel z, abs): pixel invalid."""
     occlusion_abs: float = 0.05
-    """Occlusion test, absolute part in metres (see ``occlusion_rel``)."""
+    """Absolute part of the warp's occlusion tolerance (m)."""
     filter_scale: float = 1.0
     """Resolution factor of the warp (1 = image resolution, 0.5 = half, ...)."""
     semantic_needs_motion: bool = False
-    """The semantic prior (d_sem, M_sem) counts only where the surface was once seen arriving in
-    front of what the previous frame saw there, a memory carried by the camera motion like L
-    (``PosteriorState.motion_history``): a person who walked in and paused keeps it, a poster or
-    a screen showing a person, never seen to move, does not, and is mapped."""
+    """d_sem and M_sem count only where the surface was once seen arriving (the motion history)."""
     warp_backend: str = "auto"
-    """Implementation of the warp (``warp_log_odds(backend=...)``): "auto" (the fused C++ kernel for
-    float32 CPU tensors, else torch), "torch" (the reference, any device) or "cpu" (the kernel)."""
+    """Warp implementation: "auto" (C++ kernel for float32 CPU, else torch), "torch", "cpu"."""
 
     # --- tracking / mapping weights ------------------------------------------------------------------
     mapping_min_static: float = 1e-4
@@ -69,17 +55,15 @@ class PermanenceConfig:
 
     # --- insertion gate (s_t, M_t^keep, fail-closed skip) ------------------------------------------
     tau_ins: float = 0.30
-    """tau_ins: keep a pixel for insertion when s_t = max(p_t, eta M_sem) < tau_ins (reference
-    profile 0.30; the paper's sensitivity table uses 0.5)."""
+    """tau_ins: a pixel may be inserted where s_t = max(p_t, eta M_sem) < tau_ins."""
     eta: float = 0.90
     """eta: semantic floor at insertion."""
     insertion_dilation: int = 2
     """Max-pool radius (pixels) on s_t before thresholding (kernel 2r + 1)."""
     skip_dynamic_fraction: float = 0.50
-    """Fail-closed: skip a keyframe's insertion when more than this fraction of the valid-depth
-    pixels is dynamic (posterior >= ``skip_dynamic_p``)."""
+    """Fail-closed: no insertion from a keyframe whose valid pixels are more dynamic than this."""
     skip_dynamic_p: float = 0.50
-    """A pixel counts as dynamic for the skip rule when p_t >= this (more likely dynamic than not)."""
+    """A pixel counts as dynamic for the skip rule where p_t >= this."""
     skip_keep_fraction: float = 0.20
     """Fail-closed: skip when fewer than this fraction of the valid-depth pixels would be kept."""
 
@@ -89,10 +73,9 @@ class PermanenceConfig:
     alpha_min: float = 0.03
     """alpha_min: opacity floor of the decay."""
     cleanup_depth_rel: float = 0.05
-    """A Gaussian is observed in a keyframe when its depth agrees with the keyframe's depth within
-    max(cleanup_depth_rel * D, cleanup_depth_abs)."""
+    """Cleanup: a Gaussian is observed where its depth is within max(rel D, abs) of a keyframe's."""
     cleanup_depth_abs: float = 0.08
-    """Absolute part of the cleanup depth tolerance, metres."""
+    """Absolute part of the cleanup depth tolerance (m)."""
     cleanup_dyn_threshold: float = 0.45
     """An observation is a dynamic hit when the keyframe's posterior there is > this."""
     cleanup_min_obs: int = 2

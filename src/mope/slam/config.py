@@ -47,12 +47,12 @@ MAX_ITERATIONS = 10000
 
 @dataclass
 class AblationConfig:
-    """Switches of the ablation table's components (temporal fusion is ``permanence.memoryless``)."""
+    """The ablation table's component switches (temporal fusion: ``permanence.memoryless``)."""
 
     semantic_prior: bool = True
     """Semantic prior d_t^sem / M_t^sem from the person segmenter (``SlamConfig.semantic``)."""
     insertion_gating: bool = True
-    """Fail-closed insertion gate M_t^keep = 1[max(p_t, eta M_sem) < tau_ins]; off: insert everywhere."""
+    """Insertion gate M_t^keep = 1[max(p_t, eta M_sem) < tau_ins] (fail-closed); off: insert all."""
     opacity_decay: bool = True
     """Gaussian-level post-cleanup alpha_i <- max(rho alpha_i, alpha_min) on candidates."""
 
@@ -72,42 +72,27 @@ class TrackingConfig:
     """Frame-to-model dense alignment (weighted Gauss-Newton / LM on SE(3), coarse to fine)."""
 
     resolution_scale: float | None = None
-    """Finest tracking resolution as a fraction of the input; None: the mapping resolution.
-    Track at the resolution the map is built at: a map built from half-resolution keyframes,
-    rendered at full resolution, is blurrier than the input, and that mismatch biases the
-    alignment along the translation/rotation ambiguity (frame 0 against its own map: 8 mm and
-    0.15 deg at 320x240 with full-resolution tracking, 1 mm and 0.02 deg at the map's)."""
+    """Finest tracking resolution, fraction of the input; None: the mapping resolution."""
     pyramid_levels: int = 3
     """Number of pyramid levels (each halves the resolution)."""
     min_level_width: int = 40
     """Coarser levels are used only while they are at least this many pixels wide."""
     iterations: tuple[int, ...] = (12, 8, 5)
-    """Gauss-Newton iterations per level, coarsest first (the last entries apply when fewer
-    levels are used)."""
+    """Gauss-Newton iterations per pyramid level, coarsest first (fewer levels: the last ones)."""
     sigma_photo: float = 0.03
     """sigma_I: photometric noise scale (grayscale in [0, 1]); residuals are divided by it."""
     sigma_depth: float = 0.0025
-    """sigma_D: depth noise in metres at 1 m; sigma_D(z) = sigma_depth * z^2 (structured-light
-    sensors: ~1 cm at 2 m, ~3 cm at 3.5 m)."""
+    """sigma_D at 1 m (m): the depth noise is sigma_D(z) = sigma_depth z^2."""
     depth_residual: Literal["point_to_plane", "depth"] = "depth"
-    """Geometric residual: "point_to_plane" n . (X' - P) against the rendered surface's point P
-    and normal n (ICP's; grazing surfaces weigh by their true distance), "depth" D_r - z' along
-    the ray (the depth image difference, which a grazing wall turns into a large, noisy
-    residual)."""
+    """Geometric residual: "depth" D_r - z' along the ray, or "point_to_plane" n . (X' - P)."""
     depth_edge_rel: float = 0.05
     """No depth residual where the render depth changes by more than this fraction per pixel."""
     depth_weight: float = 1.0
     """lambda_D: weight of the depth term relative to the photometric term."""
     robust_kernel: Literal["cauchy", "huber"] = "cauchy"
-    """Robust weight of a normalised residual r (IRLS): "cauchy" w = 1 / (1 + (r/k)^2), which
-    redescends, so a large coherent outlier (a person entering close to the camera, not yet in
-    the posterior) loses its pull on the pose; "huber" w = min(1, k/|r|) keeps a linear pull and
-    lets such a region drag the pose by 10-20 cm (crowd, 320x240, seed 0)."""
+    """IRLS weight of a normalised residual r: "cauchy" 1 / (1 + (r/k)^2), "huber" min(1, k/|r|)."""
     robust_scale: float = 2.0
-    """k: scale of the robust kernel on the normalised residual. 320x240, 60 frames, mope ATE
-    with 2 against 3: stop_and_go 0.20 / 0.22 cm, linger 0.19 / 0.19, static 0.18 / 0.18, crowd
-    0.20 / 0.23, walk_through 0.20 / 0.21 (5, 5, 3, 3, 3 seeds; the baseline moves the same
-    way); both are far from Huber on crowd (seed 0: 2.81 cm)."""
+    """k: scale of the robust kernel on the normalised residual (in units of sigma)."""
     alpha_valid: float = 0.95
     """A render pixel is valid for the residuals where its alpha exceeds this."""
     lm_damping: float = 1e-3
@@ -123,17 +108,11 @@ class TrackingConfig:
     max_rotation_jump_deg: float = 10.0
     """Divergence: tracked rotation further than this (deg) from the prediction."""
     max_residual_ratio: float = 4.0
-    """Suspect: a final weighted residual above this multiple of the running median triggers a
-    second alignment from the last pose (zero motion) and the better of the two is kept. Not a
-    divergence on its own: the residual also rises when the scene changes (a person walks away
-    from where the map still shows them), and refusing those frames froze the map for good
-    (such a frame is only kept from becoming a keyframe: ``keyframes.defer_suspect``)."""
+    """Suspect frame: residual above this x the running median (realigned from the last pose)."""
     residual_history: int = 20
     """How many past frames the running median residual uses (every tracked frame enters it)."""
     max_lost_frames: int = 5
-    """Recovery: after this many consecutive lost frames the next alignment is accepted unless
-    it is non-finite or has too few valid pixels (the pose-jump test is relative to a prediction
-    that no longer holds)."""
+    """Recovery: after this many lost frames in a row, any finite, well-supported pose is kept."""
     convergence_eps: float = 1e-5
     """Stop a level when the update norm falls below this."""
     depth_max: float = 10.0
@@ -145,7 +124,8 @@ class TrackingConfig:
         check_fields(self, "tracking", {
             "resolution_scale": num(0, 1, lo_open=True, none=True),
             "pyramid_levels": count(1, 8), "min_level_width": count(1, 10000),
-            "iterations": counts(0, MAX_ITERATIONS),
+            "iterations": Rule(lambda v: counts(0, MAX_ITERATIONS).accepts(v) and sum(v) > 0,
+                               f"a non-empty list of integers in [0, {MAX_ITERATIONS}], not all 0"),
             "sigma_photo": num(0, lo_open=True), "sigma_depth": num(0, lo_open=True),
             "depth_edge_rel": num(0, lo_open=True), "depth_weight": num(0),
             "robust_kernel": choice("cauchy", "huber"), "robust_scale": num(0, lo_open=True),
@@ -170,21 +150,13 @@ class KeyframeConfig:
     min_overlap: float = 0.85
     """... or the map covers (render alpha > 0.5) less than this fraction of the frame."""
     max_interval: int = 8
-    """... or at least every this many tracked frames (lost frames and up to this many suspect
-    frames in a row, ``defer_suspect``, are not keyframes)."""
+    """... or at least every this many tracked frames (also the cap of deferred suspect frames)."""
     window: int = 5
     """W: mapping window = the last W keyframes."""
     evidence_keyframes: int = 30
     """Bounded set of keyframes kept for cleanup evidence (memory bounded)."""
     defer_suspect: bool = True
-    """A frame whose tracking residual stays above ``tracking.max_residual_ratio`` x the running
-    median after the retry from the last pose is not made a keyframe: if its pose is wrong,
-    mapping it bakes the error into the map, and a wrong pose also looks like motion, which
-    itself asks for a keyframe. The next frame that tracks normally takes its place. At most
-    ``max_interval`` frames in a row are deferred: a lasting scene change (a person walking away
-    from where the map still shows them) also keeps the residual high until the running median
-    follows, and the map must not wait longer than the interval for it. The suspect frame still
-    trains the uncertainty model and moves the posterior and the motion model."""
+    """A suspect frame (tracking.max_residual_ratio) is no keyframe, up to max_interval in a row."""
 
     def __post_init__(self) -> None:
         check_fields(self, "keyframes", {
@@ -205,19 +177,15 @@ class MappingConfig:
     insert_alpha: float = 0.5
     """Insert where the render alpha is below this (map empty) ..."""
     insert_behind_rel: float = 0.05
-    """... or where the render depth lies behind the observed depth by more than
-    max(rel * D, abs) (the map is behind the observed surface)."""
+    """... or where the render lies behind the observed depth D by more than max(rel D, abs)."""
     insert_behind_abs: float = 0.05
     """Absolute part of the behind-surface tolerance (m)."""
     exposure_compensation: bool = True
-    """Store keyframes (and train the uncertainty model) in the map's brightness, a I + b with
-    the tracker's affine exposure, so that auto-exposure drift is not baked into the map."""
+    """Keyframes (and beta's training) in the map's brightness a I + b (the tracker's exposure)."""
     init_opacity: float = 0.9
     """Initial opacity of new Gaussians."""
     scale_factor: float = 0.7
-    """Initial isotropic scale = scale_factor * depth / f_map * insert_stride (f_map: focal length
-    at mapping resolution). Below 1 so that a pixel is dominated by its own Gaussian: with
-    front-to-back compositing, overlapping neighbours bias the rendered depth toward the camera."""
+    """Initial scale of a new Gaussian: scale_factor * depth / f_map * insert_stride (m)."""
     iterations: int = 15
     """Window optimisation iterations per keyframe (one random window keyframe each)."""
     first_iterations: int = 40
@@ -243,27 +211,15 @@ class MappingConfig:
     uncertainty_steps: int = 1
     """Uncertainty-model training steps per mapping iteration (lambda_u L_unc, renders detached)."""
     frame_uncertainty_steps: int = 3
-    """Uncertainty-model training steps on every tracked frame, against the map rendered at the
-    tracked pose (mapping resolution). Keyframe-only training learns too late: a person who
-    walks in between two keyframes is inserted by the next one before the model has ever seen
-    their residual against the known background. 0: keyframes only (WildGS-SLAM)."""
+    """Uncertainty-model steps on every tracked frame (map rendered at its pose); 0: keyframes."""
     densify_every: int = 10
     """Densify/prune every this many mapping iterations."""
     densify_grad: float = 2e-4
     """Clone/split Gaussians whose mean-gradient norm (averaged) exceeds this."""
     densify_max_fraction: float = 0.02
-    """At most this fraction of the map is cloned/split per densification (largest gradients
-    first): our loss is a per-pixel mean, so 3DGS's absolute gradient threshold alone lets the
-    map grow ~10x over a few keyframes on CPU-sized images. The cap always binds: 30-55 % of the
-    Gaussians exceed ``densify_grad`` at every densification, also over views mapped before, so
-    without ``densify_total_fraction`` the map grew by this fraction per densification without
-    bound (static, played forward and back 8 times: 21k inserted, 67k added by densification;
-    ``benchmarks/memory.py --pingpong``; the norm of the mean gradient instead of the mean of the
-    norms changes nothing)."""
+    """Cap of the map fraction cloned/split per densification (largest gradients first)."""
     densify_total_fraction: float | None = 0.5
-    """Densification adds at most this fraction of the Gaussians inserted so far, over the whole
-    run: the map's size follows the surface observed, not the number of keyframes (``None``: no
-    bound). 60-frame runs add 16-25 % and never reach it."""
+    """Densification adds at most this fraction of the Gaussians inserted so far (None: no cap)."""
     densify_max_scale: float = 0.05
     """Split instead of clone above this scale (m)."""
     prune_opacity: float = 0.02
@@ -273,9 +229,7 @@ class MappingConfig:
     max_gaussians: int = 200_000
     """Hard cap on the map size (densification stops there)."""
     pose_refine: bool = False
-    """After each keyframe's window optimisation, re-align every window keyframe but the oldest
-    against the map at its pose with the tracker's objective (``Mapper.refine_poses``). Off:
-    measured worse (docs/decisions.md, "Window pose refinement")."""
+    """Re-align the window keyframes but the oldest to the map after each window optimisation."""
     pose_refine_max_step: float = 0.02
     """A refinement that moves a keyframe more than this (m) is not kept (a divergence)."""
     pose_refine_max_deg: float = 1.0
@@ -292,7 +246,7 @@ class MappingConfig:
         fraction = num(0, 1)
         check_fields(self, "mapping", {
             "resolution_scale": num(0, 1, lo_open=True), "insert_stride": count(1, 64),
-            "insert_alpha": fraction, "insert_behind_rel": num(0), "insert_behind_abs": num(0),
+            "insert_alpha": num(0, 1, lo_open=True), "insert_behind_rel": num(0), "insert_behind_abs": num(0),
             "init_opacity": num(0, 1, lo_open=True, hi_open=True),
             "scale_factor": num(0, lo_open=True),
             "iterations": count(0, MAX_ITERATIONS), "first_iterations": count(0, MAX_ITERATIONS),
@@ -320,7 +274,7 @@ class SlamConfig:
     """The whole system. ``mope run --config FILE`` reads it (JSON/YAML); flags override."""
 
     preset: PresetName = "mope"
-    """Preset the settings start from (``mope run --preset``): mope, memoryless or an ablation row."""
+    """Preset the other settings start from: mope, memoryless or an ablation row (``PRESETS``)."""
     device: Literal["auto", "cpu", "cuda"] = "auto"
     """Where every tensor lives; auto: cuda when available, else cpu."""
     render_backend: Literal["auto", "reference", "cpu", "cuda"] = "auto"
@@ -332,20 +286,15 @@ class SlamConfig:
     depth_prior: str | None = None
     """Folder of predicted depth maps used as D_t (overrides depth_source)."""
     depth_prior_kind: Literal["metric", "relative"] = "metric"
-    """metric: the depth prior is depth in metres; relative: inverse depth up to a per-frame
-    scale and shift (16-bit PNG of any scale or float .npy, larger = nearer, 0 = invalid),
-    aligned to the map every frame (mope.depth)."""
+    """metric: the depth prior is in metres; relative: inverse depth up to scale and shift."""
     depth_model: str | None = None
-    """ONNX depth network (e.g. Depth Anything V2 Small) run on every frame to give D_t
-    (monocular video; needs onnxruntime). Replaces any sensor depth or depth prior."""
+    """ONNX depth network (e.g. Depth Anything V2 Small) giving D_t on every frame (onnxruntime)."""
     depth_model_kind: Literal["relative", "metric"] = "relative"
-    """relative: the model predicts inverse depth up to scale and shift (Depth Anything V2);
-    metric: depth in metres."""
+    """relative: the network predicts inverse depth up to scale and shift; metric: metres."""
     depth_model_sha256: str | None = None
     """Expected SHA-256 (hex) of the depth model file; checked before loading when given."""
     depth_scale: float = 2.0
-    """Relative depth: the median depth (m) given to the first frame; it sets the map's scale
-    (the true scale is not observable from a monocular camera)."""
+    """Relative depth: the median depth (m) given to the first frame, which sets the map's scale."""
     mono: MonoDepthConfig = field(default_factory=MonoDepthConfig)
     """Monocular depth: network input normalisation and the per-frame alignment to the map."""
     max_frames: int | None = None
@@ -357,26 +306,25 @@ class SlamConfig:
     resize: tuple[int, int] | None = None
     """Resize input images to (W, H) before use (intrinsics follow)."""
     trim_heap_every: int = 10
-    """Every this many mapped keyframes give the C heap's free pages back to the OS (glibc only,
-    ``mope._native.trim_heap``; 0 = never): without it the RSS beyond the map and the keyframes
-    grows with the sequence (allocator fragmentation, ~6 MB per 100 frames at 320x240). Not after
-    every keyframe: the pages given back fault in again, and trimming after each one cost 7 %
-    of the frame time (stop_and_go, 60 frames, 2 runs each)."""
+    """Give the C heap's free pages back to the OS every this many mapped keyframes (0: never)."""
     eval_every: int = 5
     """Rendering metrics at every this-th frame (and at keyframes)."""
     num_overlay_frames: int = 6
     """Posterior / uncertainty overlays written for this many sampled frames."""
     ablation: AblationConfig = field(default_factory=AblationConfig)
+    """The ablation table's component switches (semantic prior, insertion gate, opacity decay)."""
     permanence: PermanenceConfig = field(default_factory=PermanenceConfig)
-    """Motion Permanence. The warp runs at full resolution: with the fused C++ kernel that is the
-    fastest setting on CPU (~1 ms at 320x240; a reduced filter_scale adds the resampling around
-    the kernel and is slower), and on CUDA it is cheap anyway."""
+    """Motion Permanence: measurement m_t, fusion L_t / p_t, warp, insertion gate, cleanup."""
     uncertainty: UncertaintyConfig = field(default_factory=UncertaintyConfig)
+    """The uncertainty model beta_t: frozen features, MLP, its optimiser and loss."""
     semantic: SemanticConfig = field(default_factory=_default_semantic)
     """Semantic prior source (used when ablation.semantic_prior is on and kind != none)."""
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    """Frame-to-model dense alignment (weighted Gauss-Newton / LM on SE(3), coarse to fine)."""
     keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
+    """Keyframe selection and the local mapping window."""
     mapping: MappingConfig = field(default_factory=MappingConfig)
+    """Insertion, window optimisation, densification / pruning, cleanup, final refinement."""
 
     def __post_init__(self) -> None:
         if isinstance(self.resize, list):
@@ -393,7 +341,7 @@ class SlamConfig:
             "seed": count(0, 2**63 - 1), "depth_source": choice("sensor", "prior"),
             "depth_prior": TEXT, "max_frames": count(1, none=True), "stride": count(1, 10000),
             "start": count(0), "trim_heap_every": count(0, 100000), "eval_every": count(1),
-            "num_overlay_frames": count(0, 10000),
+            "num_overlay_frames": count(1, 10000),
             "depth_prior_kind": choice("metric", "relative"), "depth_model": TEXT,
             "depth_model_kind": choice("relative", "metric"),
             "depth_model_sha256": Rule(lambda v: isinstance(v, str) and len(v) == 64 and all(
