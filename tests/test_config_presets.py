@@ -172,3 +172,20 @@ def test_the_bench_runs_each_row_from_its_preset():
     assert c.mapping.iterations == 4 and _switches(c) == EXPECTED["memoryless"]
     c = cfg(tau_method(0.7), (("permanence.tau_ins", 0.1),))
     assert c.permanence.tau_ins == 0.7
+
+
+def test_the_system_tracks_with_the_mono_weight_and_keeps_the_config_as_given():
+    from mope.data.frame import Intrinsics
+    from mope.slam.system import System
+
+    cfg = preset_config("memoryless", {"depth_prior_kind": "relative", "semantic.kind": "none",
+                                       "uncertainty.extractor": "handcrafted",
+                                       "mono.tracking_depth_weight": 0.25})
+    system = System(cfg, Intrinsics(60.0, 60.0, 32.0, 24.0, 64, 48), device="cpu")
+    try:
+        assert system.tracker.cfg.depth_weight == 0.25
+        assert system.mapper.tracking.depth_weight == 0.25  # pose refinement aligns the same way
+        assert system.cfg == cfg and system.cfg.tracking.depth_weight == 1.0
+        assert system.cfg.permanence.memoryless and system.semantic is None
+    finally:
+        system.close()

@@ -35,7 +35,7 @@ class PermanenceConfig:
     logit_eps: float = 1e-6
     """Probabilities are clamped into [eps, 1 - eps] before logit (matters only when f = 0)."""
     memoryless: bool = False
-    """The memoryless baseline (WildGS-SLAM-like): p_t = m_t, no prior, no memory."""
+    """p_t = m_t: temporal fusion off, no memory (the presets memoryless and no_memory)."""
 
     # --- warp (W(.; T_{t-1->t}, D_t)) --------------------------------------------------------------
     occlusion_rel: float = 0.05

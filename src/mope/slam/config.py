@@ -13,7 +13,8 @@ on top:
   ``tf_semantic``, ``tf_gating``, ``tf_decay`` (temporal fusion plus one component; the row
   "full" is ``mope``) and ``no_memory`` (the full system with p_t = m_t: the memory alone off).
 
-A config carries the name of its preset (``SlamConfig.preset``); a run's ``config.json``
+A config carries the name of its preset (``SlamConfig.preset``; build configs with
+``preset_config``: ``SlamConfig(preset=NAME)`` alone only names one); a run's ``config.json``
 (``config_record``) holds that name, the fields that differ from it and the whole config, and
 reading it back (``load_config``) refuses a file whose preset no longer gives those values.
 No setting is derived from another inside the config; the one rule that picks between two
