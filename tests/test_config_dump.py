@@ -82,6 +82,9 @@ def test_bench_takes_the_settings_as_mope_run_does():
     assert over == {"mapping.iterations": 7, "ablation.opacity_decay": False,
                     "tracking.iterations": [4, 3], "semantic.kind": "none"}
     assert split_slam_flags(["--out", "B"]) == (["--out", "B"], {})
+    # a flag set to the full system's value still counts: the presets differ there
+    assert split_slam_flags(["--ablation.semantic-prior", "True"])[1] == \
+        {"ablation.semantic_prior": True}
 
 
 def test_bench_refuses_a_bad_setting_in_one_line(tmp_path, capsys):

@@ -111,7 +111,7 @@ def split_slam_flags(argv: list[str]) -> tuple[list[str], dict]:
     """Take the system's settings out of another command's arguments, in ``mope run``'s syntax:
     every ``--section.field VALUE`` (a dotted flag, e.g. ``--mapping.iterations 10``,
     ``--ablation.opacity-decay False``) is parsed by the same parser as ``mope run`` and becomes
-    a dotted override ``{"mapping.iterations": 10}`` (only the fields the flags changed).
+    a dotted override ``{"mapping.iterations": 10}`` (every field a flag names).
     Returns (the other arguments, overrides)."""
     import tyro
 
@@ -137,16 +137,17 @@ def split_slam_flags(argv: list[str]) -> tuple[list[str], dict]:
     with deferred_checks():
         cfg = tyro.cli(spec, args=mine, prog="mope (settings of the system)")
     recheck(cfg)
-    new, base = config_to_dict(cfg), config_to_dict(SlamConfig())
+    # every flag given counts, also one set to the default: the overrides go on top of presets
+    # whose values differ from the defaults
+    values = config_to_dict(cfg)
     out: dict = {}
-
-    def diff(a: dict, b: dict, prefix: str) -> None:
-        for k, v in a.items():
-            if isinstance(v, dict):
-                diff(v, b[k], prefix + k + ".")
-            elif v != b[k]:
-                out[prefix + k] = v
-    diff(new, base, "")
+    for a in mine:
+        if a.startswith("--"):
+            key = a[2:].split("=", 1)[0].replace("-", "_")
+            node = values
+            for part in key.split("."):
+                node = node[part]
+            out[key] = node
     return rest, out
 
 
