@@ -1,29 +1,28 @@
 """Every tunable number of the SLAM system, as one nested dataclass (tyro-friendly).
 
-Method presets (``SlamConfig.method``):
+Presets (``PRESETS``, ``preset_config(name)``) are complete configs, one per method the paper
+compares; ``mope run --preset NAME`` starts from one and flags or a config file override fields
+on top:
 
-* ``mope`` — the paper's full system: temporal fusion, semantic prior (when enabled), insertion
-  gating and opacity decay, each switchable through ``ablation``;
-* ``memoryless`` — the WildGS-SLAM-like baseline the paper compares against: the same tracker,
-  mapper and uncertainty model with p_t = m_t (``PermanenceConfig.memoryless``) and none of MoPe's
-  components: no semantic prior (WildGS-SLAM has none; m_t = d_unc), no insertion gate (every
-  valid-depth pixel may become a Gaussian, as in WildGS-SLAM) and no opacity decay. These are the
-  rows the paper's ablation adds on top of temporal fusion, and the gate is what keeps MoPe's map
-  smaller than the baseline's (the paper's runtime/memory claim). The uncertainty weights w_t
-  still act in tracking and mapping.
+* ``mope`` (the defaults) — the paper's full system: temporal fusion, semantic prior, insertion
+  gating and opacity decay;
+* ``memoryless`` — the WildGS-SLAM-like baseline: the same tracker, mapper and uncertainty model
+  with p_t = m_t (``permanence.memoryless``) and none of MoPe's components (no semantic prior,
+  no insertion gate, no opacity decay); the uncertainty weights w_t still act;
+* the rows of the paper's ablation table (``ABLATION_ROWS``): ``temporal_fusion``,
+  ``tf_semantic``, ``tf_gating``, ``tf_decay`` (temporal fusion plus one component; the row
+  "full" is ``mope``) and ``no_memory`` (the full system with p_t = m_t: the memory alone off).
 
-To isolate the memory alone, switch only temporal fusion off on the full system
-(``ablation.temporal_fusion=false`` with method ``mope``, the ablation row ``no_memory``): p_t =
-m_t while the semantic prior, gate and decay stay as configured.
-
-``resolve(cfg)`` turns the method and the ablation switches into the settings the parts read
-(e.g. ``permanence.memoryless``; for monocular depth ``tracking.depth_weight`` from
-``mono.tracking_depth_weight``); the system always runs a resolved config.
+A config carries the name of its preset (``SlamConfig.preset``; build configs with
+``preset_config``: ``SlamConfig(preset=NAME)`` alone only names one); a run's ``config.json``
+(``config_record``) holds that name, the fields that differ from it and the whole config, and
+reading it back (``load_config``) refuses a file whose preset no longer gives those values.
+No setting is derived from another inside the config; the one rule that picks between two
+fields is ``tracking_settings`` (monocular depth: ``mono.tracking_depth_weight``).
 """
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import json
 import typing
@@ -49,41 +48,24 @@ MAX_ITERATIONS = 10000
 
 @dataclass
 class AblationConfig:
-    """The switches of the paper's ablation table (Table "progressive ablation")."""
+    """The ablation table's component switches (temporal fusion: ``permanence.memoryless``)."""
 
-    temporal_fusion: bool = True
-    """Temporal fusion (the paper's Motion Permanence, L_t from L~_{t-1->t}); off: p_t = m_t."""
     semantic_prior: bool = True
     """Semantic prior d_t^sem / M_t^sem from the person segmenter (``SlamConfig.semantic``)."""
     insertion_gating: bool = True
-    """Fail-closed insertion gate M_t^keep = 1[max(p_t, eta M_sem) < tau_ins] + skip rule; off:
-    every valid-depth pixel may be inserted (the posterior still weights the losses)."""
+    """Insertion gate M_t^keep = 1[max(p_t, eta M_sem) < tau_ins] (fail-closed); off: insert all."""
     opacity_decay: bool = True
     """Gaussian-level post-cleanup alpha_i <- max(rho alpha_i, alpha_min) on candidates."""
 
     def __post_init__(self) -> None:
         check_fields(self, "ablation", {f: FLAG for f in (
-            "temporal_fusion", "semantic_prior", "insertion_gating", "opacity_decay")})
+            "semantic_prior", "insertion_gating", "opacity_decay")})
 
 
-ABLATION_ROWS = ("temporal_fusion", "tf_semantic", "tf_gating", "tf_decay", "full", "no_memory")
-
-
-def ablation_preset(name: str) -> AblationConfig:
-    """The five rows of the paper's ablation table: temporal fusion only; TF + semantic prior;
-    TF + insertion gating; TF + opacity decay; full. Plus ``no_memory``: the full system with
-    temporal fusion off (p_t = m_t), which isolates Motion Permanence itself."""
-    rows = {
-        "temporal_fusion": AblationConfig(True, False, False, False),
-        "tf_semantic": AblationConfig(True, True, False, False),
-        "tf_gating": AblationConfig(True, False, True, False),
-        "tf_decay": AblationConfig(True, False, False, True),
-        "full": AblationConfig(True, True, True, True),
-        "no_memory": AblationConfig(False, True, True, True),
-    }
-    if name not in rows:
-        raise ConfigError(f"unknown ablation row {name!r}; valid: {list(rows)}")
-    return rows[name]
+#: names of the presets (``PRESETS``), in the order ``mope config dump`` and the help list them
+PresetName = Literal["mope", "memoryless", "temporal_fusion", "tf_semantic", "tf_gating",
+                     "tf_decay", "no_memory"]
+PRESET_NAMES: tuple[str, ...] = typing.get_args(PresetName)
 
 
 @dataclass
@@ -91,42 +73,27 @@ class TrackingConfig:
     """Frame-to-model dense alignment (weighted Gauss-Newton / LM on SE(3), coarse to fine)."""
 
     resolution_scale: float | None = None
-    """Finest tracking resolution as a fraction of the input; None: the mapping resolution.
-    Track at the resolution the map is built at: a map built from half-resolution keyframes,
-    rendered at full resolution, is blurrier than the input, and that mismatch biases the
-    alignment along the translation/rotation ambiguity (frame 0 against its own map: 8 mm and
-    0.15 deg at 320x240 with full-resolution tracking, 1 mm and 0.02 deg at the map's)."""
+    """Finest tracking resolution, fraction of the input; None: the mapping resolution."""
     pyramid_levels: int = 3
     """Number of pyramid levels (each halves the resolution)."""
     min_level_width: int = 40
     """Coarser levels are used only while they are at least this many pixels wide."""
     iterations: tuple[int, ...] = (12, 8, 5)
-    """Gauss-Newton iterations per level, coarsest first (the last entries apply when fewer
-    levels are used)."""
+    """Gauss-Newton iterations per pyramid level, coarsest first (fewer levels: the last ones)."""
     sigma_photo: float = 0.03
     """sigma_I: photometric noise scale (grayscale in [0, 1]); residuals are divided by it."""
     sigma_depth: float = 0.0025
-    """sigma_D: depth noise in metres at 1 m; sigma_D(z) = sigma_depth * z^2 (structured-light
-    sensors: ~1 cm at 2 m, ~3 cm at 3.5 m)."""
+    """sigma_D at 1 m (m): the depth noise is sigma_D(z) = sigma_depth z^2."""
     depth_residual: Literal["point_to_plane", "depth"] = "depth"
-    """Geometric residual: "point_to_plane" n . (X' - P) against the rendered surface's point P
-    and normal n (ICP's; grazing surfaces weigh by their true distance), "depth" D_r - z' along
-    the ray (the depth image difference, which a grazing wall turns into a large, noisy
-    residual)."""
+    """Geometric residual: "depth" D_r - z' along the ray, or "point_to_plane" n . (X' - P)."""
     depth_edge_rel: float = 0.05
     """No depth residual where the render depth changes by more than this fraction per pixel."""
     depth_weight: float = 1.0
     """lambda_D: weight of the depth term relative to the photometric term."""
     robust_kernel: Literal["cauchy", "huber"] = "cauchy"
-    """Robust weight of a normalised residual r (IRLS): "cauchy" w = 1 / (1 + (r/k)^2), which
-    redescends, so a large coherent outlier (a person entering close to the camera, not yet in
-    the posterior) loses its pull on the pose; "huber" w = min(1, k/|r|) keeps a linear pull and
-    lets such a region drag the pose by 10-20 cm (crowd, 320x240, seed 0)."""
+    """IRLS weight of a normalised residual r: "cauchy" 1 / (1 + (r/k)^2), "huber" min(1, k/|r|)."""
     robust_scale: float = 2.0
-    """k: scale of the robust kernel on the normalised residual. 320x240, 60 frames, mope ATE
-    with 2 against 3: stop_and_go 0.20 / 0.22 cm, linger 0.19 / 0.19, static 0.18 / 0.18, crowd
-    0.20 / 0.23, walk_through 0.20 / 0.21 (5, 5, 3, 3, 3 seeds; the baseline moves the same
-    way); both are far from Huber on crowd (seed 0: 2.81 cm)."""
+    """k: scale of the robust kernel on the normalised residual (in units of sigma)."""
     alpha_valid: float = 0.95
     """A render pixel is valid for the residuals where its alpha exceeds this."""
     lm_damping: float = 1e-3
@@ -142,17 +109,11 @@ class TrackingConfig:
     max_rotation_jump_deg: float = 10.0
     """Divergence: tracked rotation further than this (deg) from the prediction."""
     max_residual_ratio: float = 4.0
-    """Suspect: a final weighted residual above this multiple of the running median triggers a
-    second alignment from the last pose (zero motion) and the better of the two is kept. Not a
-    divergence on its own: the residual also rises when the scene changes (a person walks away
-    from where the map still shows them), and refusing those frames froze the map for good
-    (such a frame is only kept from becoming a keyframe: ``keyframes.defer_suspect``)."""
+    """Suspect frame: residual above this x the running median (realigned from the last pose)."""
     residual_history: int = 20
     """How many past frames the running median residual uses (every tracked frame enters it)."""
     max_lost_frames: int = 5
-    """Recovery: after this many consecutive lost frames the next alignment is accepted unless
-    it is non-finite or has too few valid pixels (the pose-jump test is relative to a prediction
-    that no longer holds)."""
+    """Recovery: after this many lost frames in a row, any finite, well-supported pose is kept."""
     convergence_eps: float = 1e-5
     """Stop a level when the update norm falls below this."""
     depth_max: float = 10.0
@@ -164,7 +125,8 @@ class TrackingConfig:
         check_fields(self, "tracking", {
             "resolution_scale": num(0, 1, lo_open=True, none=True),
             "pyramid_levels": count(1, 8), "min_level_width": count(1, 10000),
-            "iterations": counts(0, MAX_ITERATIONS),
+            "iterations": Rule(lambda v: counts(0, MAX_ITERATIONS).accepts(v) and sum(v) > 0,
+                               f"a non-empty list of integers in [0, {MAX_ITERATIONS}], not all 0"),
             "sigma_photo": num(0, lo_open=True), "sigma_depth": num(0, lo_open=True),
             "depth_edge_rel": num(0, lo_open=True), "depth_weight": num(0),
             "robust_kernel": choice("cauchy", "huber"), "robust_scale": num(0, lo_open=True),
@@ -189,21 +151,13 @@ class KeyframeConfig:
     min_overlap: float = 0.85
     """... or the map covers (render alpha > 0.5) less than this fraction of the frame."""
     max_interval: int = 8
-    """... or at least every this many tracked frames (lost frames and up to this many suspect
-    frames in a row, ``defer_suspect``, are not keyframes)."""
+    """... or at least every this many tracked frames (also the cap of deferred suspect frames)."""
     window: int = 5
     """W: mapping window = the last W keyframes."""
     evidence_keyframes: int = 30
     """Bounded set of keyframes kept for cleanup evidence (memory bounded)."""
     defer_suspect: bool = True
-    """A frame whose tracking residual stays above ``tracking.max_residual_ratio`` x the running
-    median after the retry from the last pose is not made a keyframe: if its pose is wrong,
-    mapping it bakes the error into the map, and a wrong pose also looks like motion, which
-    itself asks for a keyframe. The next frame that tracks normally takes its place. At most
-    ``max_interval`` frames in a row are deferred: a lasting scene change (a person walking away
-    from where the map still shows them) also keeps the residual high until the running median
-    follows, and the map must not wait longer than the interval for it. The suspect frame still
-    trains the uncertainty model and moves the posterior and the motion model."""
+    """A suspect frame (tracking.max_residual_ratio) is no keyframe, up to max_interval in a row."""
 
     def __post_init__(self) -> None:
         check_fields(self, "keyframes", {
@@ -224,19 +178,15 @@ class MappingConfig:
     insert_alpha: float = 0.5
     """Insert where the render alpha is below this (map empty) ..."""
     insert_behind_rel: float = 0.05
-    """... or where the render depth lies behind the observed depth by more than
-    max(rel * D, abs) (the map is behind the observed surface)."""
+    """... or where the render lies behind the observed depth D by more than max(rel D, abs)."""
     insert_behind_abs: float = 0.05
     """Absolute part of the behind-surface tolerance (m)."""
     exposure_compensation: bool = True
-    """Store keyframes (and train the uncertainty model) in the map's brightness, a I + b with
-    the tracker's affine exposure, so that auto-exposure drift is not baked into the map."""
+    """Keyframes (and beta's training) in the map's brightness a I + b (the tracker's exposure)."""
     init_opacity: float = 0.9
     """Initial opacity of new Gaussians."""
     scale_factor: float = 0.7
-    """Initial isotropic scale = scale_factor * depth / f_map * insert_stride (f_map: focal length
-    at mapping resolution). Below 1 so that a pixel is dominated by its own Gaussian: with
-    front-to-back compositing, overlapping neighbours bias the rendered depth toward the camera."""
+    """Initial scale of a new Gaussian: scale_factor * depth / f_map * insert_stride (m)."""
     iterations: int = 15
     """Window optimisation iterations per keyframe (one random window keyframe each)."""
     first_iterations: int = 40
@@ -262,27 +212,15 @@ class MappingConfig:
     uncertainty_steps: int = 1
     """Uncertainty-model training steps per mapping iteration (lambda_u L_unc, renders detached)."""
     frame_uncertainty_steps: int = 3
-    """Uncertainty-model training steps on every tracked frame, against the map rendered at the
-    tracked pose (mapping resolution). Keyframe-only training learns too late: a person who
-    walks in between two keyframes is inserted by the next one before the model has ever seen
-    their residual against the known background. 0: keyframes only (WildGS-SLAM)."""
+    """Uncertainty-model steps on every tracked frame (map rendered at its pose); 0: keyframes."""
     densify_every: int = 10
     """Densify/prune every this many mapping iterations."""
     densify_grad: float = 2e-4
     """Clone/split Gaussians whose mean-gradient norm (averaged) exceeds this."""
     densify_max_fraction: float = 0.02
-    """At most this fraction of the map is cloned/split per densification (largest gradients
-    first): our loss is a per-pixel mean, so 3DGS's absolute gradient threshold alone lets the
-    map grow ~10x over a few keyframes on CPU-sized images. The cap always binds: 30-55 % of the
-    Gaussians exceed ``densify_grad`` at every densification, also over views mapped before, so
-    without ``densify_total_fraction`` the map grew by this fraction per densification without
-    bound (static, played forward and back 8 times: 21k inserted, 67k added by densification;
-    ``benchmarks/memory.py --pingpong``; the norm of the mean gradient instead of the mean of the
-    norms changes nothing)."""
+    """Cap of the map fraction cloned/split per densification (largest gradients first)."""
     densify_total_fraction: float | None = 0.5
-    """Densification adds at most this fraction of the Gaussians inserted so far, over the whole
-    run: the map's size follows the surface observed, not the number of keyframes (``None``: no
-    bound). 60-frame runs add 16-25 % and never reach it."""
+    """Densification adds at most this fraction of the Gaussians inserted so far (None: no cap)."""
     densify_max_scale: float = 0.05
     """Split instead of clone above this scale (m)."""
     prune_opacity: float = 0.02
@@ -292,9 +230,7 @@ class MappingConfig:
     max_gaussians: int = 200_000
     """Hard cap on the map size (densification stops there)."""
     pose_refine: bool = False
-    """After each keyframe's window optimisation, re-align every window keyframe but the oldest
-    against the map at its pose with the tracker's objective (``Mapper.refine_poses``). Off:
-    measured worse (docs/decisions.md, "Window pose refinement")."""
+    """Re-align the window keyframes but the oldest to the map after each window optimisation."""
     pose_refine_max_step: float = 0.02
     """A refinement that moves a keyframe more than this (m) is not kept (a divergence)."""
     pose_refine_max_deg: float = 1.0
@@ -311,7 +247,7 @@ class MappingConfig:
         fraction = num(0, 1)
         check_fields(self, "mapping", {
             "resolution_scale": num(0, 1, lo_open=True), "insert_stride": count(1, 64),
-            "insert_alpha": fraction, "insert_behind_rel": num(0), "insert_behind_abs": num(0),
+            "insert_alpha": num(0, 1, lo_open=True), "insert_behind_rel": num(0), "insert_behind_abs": num(0),
             "init_opacity": num(0, 1, lo_open=True, hi_open=True),
             "scale_factor": num(0, lo_open=True),
             "iterations": count(0, MAX_ITERATIONS), "first_iterations": count(0, MAX_ITERATIONS),
@@ -338,8 +274,8 @@ class MappingConfig:
 class SlamConfig:
     """The whole system. ``mope run --config FILE`` reads it (JSON/YAML); flags override."""
 
-    method: Literal["mope", "memoryless"] = "mope"
-    """mope: Motion Permanence on; memoryless: p_t = m_t (WildGS-SLAM-like baseline)."""
+    preset: PresetName = "mope"
+    """Preset the other settings start from: mope, memoryless or an ablation row (``PRESETS``)."""
     device: Literal["auto", "cpu", "cuda"] = "auto"
     """Where every tensor lives; auto: cuda when available, else cpu."""
     render_backend: Literal["auto", "reference", "cpu", "cuda"] = "auto"
@@ -351,20 +287,15 @@ class SlamConfig:
     depth_prior: str | None = None
     """Folder of predicted depth maps used as D_t (overrides depth_source)."""
     depth_prior_kind: Literal["metric", "relative"] = "metric"
-    """metric: the depth prior is depth in metres; relative: inverse depth up to a per-frame
-    scale and shift (16-bit PNG of any scale or float .npy, larger = nearer, 0 = invalid),
-    aligned to the map every frame (mope.depth)."""
+    """metric: the depth prior is in metres; relative: inverse depth up to scale and shift."""
     depth_model: str | None = None
-    """ONNX depth network (e.g. Depth Anything V2 Small) run on every frame to give D_t
-    (monocular video; needs onnxruntime). Replaces any sensor depth or depth prior."""
+    """ONNX depth network (e.g. Depth Anything V2 Small) giving D_t on every frame (onnxruntime)."""
     depth_model_kind: Literal["relative", "metric"] = "relative"
-    """relative: the model predicts inverse depth up to scale and shift (Depth Anything V2);
-    metric: depth in metres."""
+    """relative: the network predicts inverse depth up to scale and shift; metric: metres."""
     depth_model_sha256: str | None = None
     """Expected SHA-256 (hex) of the depth model file; checked before loading when given."""
     depth_scale: float = 2.0
-    """Relative depth: the median depth (m) given to the first frame; it sets the map's scale
-    (the true scale is not observable from a monocular camera)."""
+    """Relative depth: the median depth (m) given to the first frame, which sets the map's scale."""
     mono: MonoDepthConfig = field(default_factory=MonoDepthConfig)
     """Monocular depth: network input normalisation and the per-frame alignment to the map."""
     max_frames: int | None = None
@@ -376,26 +307,25 @@ class SlamConfig:
     resize: tuple[int, int] | None = None
     """Resize input images to (W, H) before use (intrinsics follow)."""
     trim_heap_every: int = 10
-    """Every this many mapped keyframes give the C heap's free pages back to the OS (glibc only,
-    ``mope._native.trim_heap``; 0 = never): without it the RSS beyond the map and the keyframes
-    grows with the sequence (allocator fragmentation, ~6 MB per 100 frames at 320x240). Not after
-    every keyframe: the pages given back fault in again, and trimming after each one cost 7 %
-    of the frame time (stop_and_go, 60 frames, 2 runs each)."""
+    """Give the C heap's free pages back to the OS every this many mapped keyframes (0: never)."""
     eval_every: int = 5
     """Rendering metrics at every this-th frame (and at keyframes)."""
     num_overlay_frames: int = 6
     """Posterior / uncertainty overlays written for this many sampled frames."""
     ablation: AblationConfig = field(default_factory=AblationConfig)
+    """The ablation table's component switches (semantic prior, insertion gate, opacity decay)."""
     permanence: PermanenceConfig = field(default_factory=PermanenceConfig)
-    """Motion Permanence. The warp runs at full resolution: with the fused C++ kernel that is the
-    fastest setting on CPU (~1 ms at 320x240; a reduced filter_scale adds the resampling around
-    the kernel and is slower), and on CUDA it is cheap anyway."""
+    """Motion Permanence: measurement m_t, fusion L_t / p_t, warp, insertion gate, cleanup."""
     uncertainty: UncertaintyConfig = field(default_factory=UncertaintyConfig)
+    """The uncertainty model beta_t: frozen features, MLP, its optimiser and loss."""
     semantic: SemanticConfig = field(default_factory=_default_semantic)
     """Semantic prior source (used when ablation.semantic_prior is on and kind != none)."""
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    """Frame-to-model dense alignment (weighted Gauss-Newton / LM on SE(3), coarse to fine)."""
     keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
+    """Keyframe selection and the local mapping window."""
     mapping: MappingConfig = field(default_factory=MappingConfig)
+    """Insertion, window optimisation, densification / pruning, cleanup, final refinement."""
 
     def __post_init__(self) -> None:
         if isinstance(self.resize, list):
@@ -407,12 +337,12 @@ class SlamConfig:
                  for name, cls in part.items()}
         check_fields(self, "", {
             **rules,
-            "method": choice("mope", "memoryless"), "device": choice("auto", "cpu", "cuda"),
+            "preset": choice(*PRESET_NAMES), "device": choice("auto", "cpu", "cuda"),
             "render_backend": choice("auto", "reference", "cpu", "cuda"),
             "seed": count(0, 2**63 - 1), "depth_source": choice("sensor", "prior"),
             "depth_prior": TEXT, "max_frames": count(1, none=True), "stride": count(1, 10000),
             "start": count(0), "trim_heap_every": count(0, 100000), "eval_every": count(1),
-            "num_overlay_frames": count(0, 10000),
+            "num_overlay_frames": count(1, 10000),
             "depth_prior_kind": choice("metric", "relative"), "depth_model": TEXT,
             "depth_model_kind": choice("relative", "metric"),
             "depth_model_sha256": Rule(lambda v: isinstance(v, str) and len(v) == 64 and all(
@@ -425,23 +355,78 @@ class SlamConfig:
                            "(width, height) with each in [8, 16384]", none=True)})
 
 
-def resolve(cfg: SlamConfig) -> SlamConfig:
-    """A copy with the method preset and ablation switches applied to the parts' configs.
+# ------------------------------------------------------------------ presets
 
-    p_t = m_t <=> method == "memoryless" or ablation.temporal_fusion is False. The memoryless
-    method (the WildGS-SLAM-like baseline) also switches every other MoPe component off, whatever
-    ``ablation`` says; ``ablation.temporal_fusion=false`` on method mope switches off the memory
-    alone."""
-    out = copy.deepcopy(cfg)
-    if cfg.method == "memoryless":
-        out.ablation = AblationConfig(temporal_fusion=False, semantic_prior=False,
-                                      insertion_gating=False, opacity_decay=False)
-    memoryless = not out.ablation.temporal_fusion
-    out.permanence = dataclasses.replace(out.permanence, memoryless=memoryless)
-    if is_monocular(out) and out.mono.tracking_depth_weight is not None:
-        out.tracking = dataclasses.replace(out.tracking,
-                                           depth_weight=out.mono.tracking_depth_weight)
+
+def _preset(name: str, *, semantic_prior: bool = True, insertion_gating: bool = True,
+            opacity_decay: bool = True, memoryless: bool = False) -> SlamConfig:
+    return SlamConfig(preset=name, permanence=PermanenceConfig(memoryless=memoryless),
+                      ablation=AblationConfig(semantic_prior, insertion_gating, opacity_decay))
+
+
+#: every preset as a complete config; the keys are PRESET_NAMES
+PRESETS: dict[str, typing.Callable[[], SlamConfig]] = {
+    "mope": SlamConfig,
+    # the baseline inserts everywhere, as WildGS-SLAM does: the gate is what keeps MoPe's map
+    # smaller (the paper's runtime/memory claim), so it is not part of the comparison's baseline
+    "memoryless": lambda: _preset("memoryless", semantic_prior=False, insertion_gating=False,
+                                  opacity_decay=False, memoryless=True),
+    "temporal_fusion": lambda: _preset("temporal_fusion", semantic_prior=False,
+                                       insertion_gating=False, opacity_decay=False),
+    "tf_semantic": lambda: _preset("tf_semantic", insertion_gating=False, opacity_decay=False),
+    "tf_gating": lambda: _preset("tf_gating", semantic_prior=False, opacity_decay=False),
+    "tf_decay": lambda: _preset("tf_decay", semantic_prior=False, insertion_gating=False),
+    "no_memory": lambda: _preset("no_memory", memoryless=True),
+}
+assert tuple(PRESETS) == PRESET_NAMES
+
+#: the rows of the paper's ablation table (in its order) -> the preset each runs; "full" is the
+#: whole system, and ``no_memory`` (not in the paper) isolates Motion Permanence itself
+ABLATION_ROWS: dict[str, str] = {
+    "temporal_fusion": "temporal_fusion", "tf_semantic": "tf_semantic", "tf_gating": "tf_gating",
+    "tf_decay": "tf_decay", "full": "mope", "no_memory": "no_memory"}
+
+
+def preset_config(name: str, overrides: dict | None = None) -> SlamConfig:
+    """The complete config of preset ``name``, with dotted ``overrides`` (``apply_overrides``)
+    on top. An unknown name is a ConfigError listing the presets."""
+    if not isinstance(name, str) or name not in PRESETS:
+        raise ConfigError(f"config: unknown preset {name!r}; valid: {list(PRESETS)}")
+    cfg = PRESETS[name]()
+    return apply_overrides(cfg, overrides) if overrides else cfg
+
+
+def config_overrides(cfg: SlamConfig) -> dict:
+    """``{dotted key: value}`` of every field where ``cfg`` differs from its preset."""
+    return _dotted_diff(config_to_dict(cfg), config_to_dict(preset_config(cfg.preset)))
+
+
+def _dotted_diff(new: dict, old: dict, prefix: str = "") -> dict:
+    out: dict = {}
+    for k in sorted(set(new) | set(old)):
+        a, b = new.get(k, _ABSENT), old.get(k, _ABSENT)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out.update(_dotted_diff(a, b, prefix + k + "."))
+        elif a != b and prefix + k != "preset":
+            out[prefix + k] = a
     return out
+
+
+class _Absent:
+    def __repr__(self) -> str:
+        return "absent"
+
+
+_ABSENT = _Absent()
+
+
+def tracking_settings(cfg: SlamConfig) -> TrackingConfig:
+    """The tracker's settings of a run: ``cfg.tracking``, except that on monocular depth
+    (``is_monocular``) the depth-term weight is ``mono.tracking_depth_weight`` unless that is
+    None. Both fields stay as given in the config (and its config.json)."""
+    if is_monocular(cfg) and cfg.mono.tracking_depth_weight is not None:
+        return dataclasses.replace(cfg.tracking, depth_weight=cfg.mono.tracking_depth_weight)
+    return cfg.tracking
 
 
 def is_monocular(cfg: SlamConfig) -> bool:
@@ -523,8 +508,17 @@ def _from_dict(cls, d: dict, prefix: str = ""):
 
 
 def config_from_dict(d: dict, base: SlamConfig | None = None) -> SlamConfig:
-    """SlamConfig from a (possibly partial) nested dict; missing keys keep ``base``'s values."""
-    merged = config_to_dict(base if base is not None else SlamConfig())
+    """SlamConfig from a (possibly partial) nested dict; missing keys keep ``base``'s values.
+    A top-level ``preset`` key names the preset the other keys apply to: without ``base`` that
+    preset is the base; with a ``base`` of another preset it is a ConfigError (a preset is where
+    the settings start, not a setting of its own)."""
+    name = d.get("preset")
+    if base is None:
+        base = SlamConfig() if name is None else preset_config(name)
+    if name is not None and name != base.preset:
+        raise ConfigError(f"config: preset {name!r} differs from the preset the settings start "
+                          f"from ({base.preset!r}); name the preset once")
+    merged = config_to_dict(base)
     _merge(merged, d, "")
     return _from_dict(SlamConfig, merged)
 
@@ -533,6 +527,11 @@ def config_from_dict(d: dict, base: SlamConfig | None = None) -> SlamConfig:
 RENAMED_KEYS = {
     "tracking.huber": "tracking.robust_scale (the Huber kernel is tracking.robust_kernel: huber; "
                       "the default is now cauchy)",
+    "method": "preset (mope run --preset NAME; a preset sets every field of its method)",
+    "ablation.temporal_fusion": "permanence.memoryless (its negation: temporal fusion off is "
+                                "memoryless true)",
+    "semantic.sem_floor": "permanence.sem_floor (the d_sem floor; the semantic section's copy "
+                          "was never read)",
 }
 
 
@@ -581,8 +580,12 @@ def parse_overrides(items) -> dict:
     return out
 
 
-def load_config(path: Path, base: SlamConfig | None = None) -> SlamConfig:
-    """Read a config FILE (.json, or .yaml/.yml when pyyaml is installed). Every problem is a
+def load_config(path: Path, preset: str | None = None) -> SlamConfig:
+    """Read a config FILE (.json, or .yaml/.yml when pyyaml is installed): either settings (a
+    nested mapping of fields, optionally with a top-level ``preset``; the others apply on top
+    of it) or a run's config.json (``config_record``: rebuilt from its preset and overrides,
+    and refused when that no longer gives the config the run recorded). ``preset``: the preset
+    asked for (``--preset``); a file that names another is refused. Every problem is a
     ConfigError naming the file: missing, unreadable, not UTF-8, invalid JSON / YAML (YAML's
     python tags included: only plain data is read), unknown keys, values out of range."""
     path = Path(path)
@@ -616,11 +619,52 @@ def load_config(path: Path, base: SlamConfig | None = None) -> SlamConfig:
             raise ConfigError(f"config file {path}:{e.lineno}: invalid JSON ({e.msg})") from None
     if not isinstance(data, dict):
         raise ConfigError(f"config file {path}: the top level must be a mapping")
+    named = data.get("preset")
+    if preset is not None and named is not None and named != preset:
+        raise ConfigError(f"config file {path}: its preset is {named!r}, not {preset!r} as "
+                          f"asked (--preset); name the preset once")
     try:
-        return config_from_dict(data, base=base)
+        if "resolved" in data:
+            return config_from_record(data)
+        return config_from_dict(data, base=None if preset is None else preset_config(preset))
     except ValueError as e:
         raise ConfigError(f"config file {path}: {e}") from None
 
 
+def config_record(cfg: SlamConfig) -> dict:
+    """What a run's config.json holds: ``{"preset": name, "overrides": {dotted key: value} of
+    the fields that differ from the preset, "resolved": every field}``."""
+    return {"preset": cfg.preset, "overrides": config_overrides(cfg),
+            "resolved": config_to_dict(cfg)}
+
+
+def config_from_record(record: dict) -> SlamConfig:
+    """The config of a ``config_record``: its preset with its overrides, which must give its
+    ``resolved`` fields; a ConfigError names the first field that differs (the preset or a
+    default changed since the record was written)."""
+    if set(record) != {"preset", "overrides", "resolved"} or \
+            not isinstance(record["overrides"], dict) or not isinstance(record["resolved"], dict):
+        raise ConfigError("config: a run record has exactly the keys preset, overrides "
+                          "(a mapping) and resolved (a mapping)")
+    cfg = preset_config(record["preset"], record["overrides"])
+    diff = _dotted_diff(record["resolved"], config_to_dict(cfg))
+    if diff:
+        key = next(iter(diff))
+        now = _lookup(config_to_dict(cfg), key)
+        raise ConfigError(
+            f"config: preset {record['preset']!r} with the recorded overrides now gives {key} = "
+            f"{now!r}, the run recorded {diff[key]!r} ({len(diff)} field(s) differ: the preset or "
+            f"a default changed since); to rerun the recorded values use the record's "
+            f"\"resolved\" mapping as the config file")
+    return cfg
+
+
+def _lookup(d: dict, key: str):
+    for part in key.split("."):
+        d = d.get(part, _ABSENT) if isinstance(d, dict) else _ABSENT
+    return d
+
+
 def save_config(cfg: SlamConfig, path: Path) -> None:
-    Path(path).write_text(json.dumps(config_to_dict(cfg), indent=2) + "\n")
+    """Write ``config_record(cfg)`` as JSON (what ``load_config`` reads back as ``cfg``)."""
+    Path(path).write_text(json.dumps(config_record(cfg), indent=2) + "\n")
