@@ -1,5 +1,6 @@
-"""mope.slam.prefetch.PriorPrefetch: the person prior of upcoming frames on a worker thread,
-computed only while the gate is open, once per frame, in order, one call at a time."""
+"""mope.slam.prefetch.Prefetch: per-frame work of upcoming frames (the person prior, the depth
+network) on a worker thread, computed only while the gate is open, once per job, in order, one
+call at a time; errors reach the take of their own job."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ import numpy as np
 import pytest
 
 from mope.data import Frame
-from mope.slam.prefetch import PriorPrefetch
+from mope.slam.prefetch import Prefetch
 
 
 def _frame(i: int) -> Frame:
@@ -41,11 +42,17 @@ class Recorder:
             self._busy.release()
 
 
+def PriorPrefetch(prior, nice: int = 0) -> Prefetch:
+    """A prefetch of the person prior alone, with the System's call of it."""
+    return Prefetch({"prior": lambda f: prior.person_probability(f.rgb, frame_index=f.index)},
+                    nice)
+
+
 def test_nothing_runs_while_the_gate_is_closed_and_all_runs_while_open():
     rec = Recorder()
     pf = PriorPrefetch(rec)
     for i in range(1, 5):
-        pf.submit(i, _frame(i))
+        pf.submit("prior", i, _frame(i))
     time.sleep(0.2)
     assert rec.calls == []  # closed gate: the worker is parked
     with pf.open():
@@ -54,9 +61,9 @@ def test_nothing_runs_while_the_gate_is_closed_and_all_runs_while_open():
             time.sleep(0.01)
     pf.settle()
     assert [c[0] for c in rec.calls] == [1, 2, 3, 4]
-    assert all(c[1] == "mope-person-prior" for c in rec.calls)
+    assert all(c[1] == "mope-prefetch" for c in rec.calls)
     for i in range(1, 5):
-        assert pf.take(i, _frame(i)).max() == i
+        assert pf.take("prior", i, _frame(i)).value.max() == i
     assert (pf.ahead, pf.in_line, pf.waited) == (4, 0, 0)
     assert all(taking is None for _, _, taking in rec.calls)
     pf.shutdown()
@@ -70,14 +77,14 @@ def test_with_the_gate_closed_each_frame_is_computed_only_while_it_is_taken():
     rec = Recorder(delay=0.01)
     pf = PriorPrefetch(rec)
     for i in range(5):
-        pf.submit(i, _frame(i))
+        pf.submit("prior", i, _frame(i))
     deadline = time.time() + 10  # the worker picks job 0 and parks at the gate
-    while not pf._jobs[0][0].running() and time.time() < deadline:
+    while not pf._jobs["prior", 0][0].running() and time.time() < deadline:
         time.sleep(0.01)
     got = []
     for i in range(5):
         rec.taking = i
-        got.append(float(pf.take(i, _frame(i)).max()))
+        got.append(float(pf.take("prior", i, _frame(i)).value.max()))
         rec.taking = None
         time.sleep(0.05)  # room for the worker to run ahead, which it must not
     pf.settle()
@@ -86,10 +93,12 @@ def test_with_the_gate_closed_each_frame_is_computed_only_while_it_is_taken():
     assert all(index == taking for index, _, taking in rec.calls)
     assert pf.ahead == 0 and pf.in_line + pf.waited == 5 and pf.waited >= 1
     assert sum(c[1] == threading.current_thread().name for c in rec.calls) == pf.in_line
-    assert pf.take(7, _frame(7)).max() == 7  # never submitted: in line
-    pf.submit(8, _frame(8))
-    with pytest.raises(ValueError, match="queued as index 8 but processed as 9"):
-        pf.take(8, _frame(9))
+    assert pf.take("prior", 7, _frame(7)).value.max() == 7  # never submitted: in line
+    pf.submit("prior", 8, _frame(8))
+    with pytest.raises(ValueError,
+                       match=r"prefetch \(prior\): frame 8 was queued as index 8 but "
+                             r"processed as 9"):
+        pf.take("prior", 8, _frame(9))
     pf.shutdown()
 
 
@@ -97,17 +106,86 @@ def test_an_error_of_the_prior_reaches_the_frame_that_takes_it():
     rec = Recorder(fail_on=2)
     pf = PriorPrefetch(rec)
     for i in range(1, 4):
-        pf.submit(i, _frame(i))
+        pf.submit("prior", i, _frame(i))
     with pf.open():
         deadline = time.time() + 10
         while not all(job.done() for job, _ in pf._jobs.values()) and time.time() < deadline:
             time.sleep(0.01)
-    assert pf.take(1, _frame(1)).max() == 1
+    assert pf.take("prior", 1, _frame(1)).value.max() == 1
     with pytest.raises(OSError, match="frame 2"):
-        pf.take(2, _frame(2))
-    assert pf.take(3, _frame(3)).max() == 3
+        pf.take("prior", 2, _frame(2))
+    assert pf.take("prior", 3, _frame(3)).value.max() == 3
     assert pf.ahead == 3  # the error too was computed ahead, and raised when taken
     pf.shutdown()
+
+
+def test_two_tasks_run_in_the_submitted_order_and_each_error_reaches_its_own_take():
+    """The System's order per frame: depth, then the prior (due on even counts). Interleaved
+    jobs run one at a time in that order on the worker; a failing depth job of frame 3 is raised
+    only by its own take, the jobs around it still give their results; the counts and the
+    per-job wall time (the work sleeps 20 ms) are reported per task."""
+    log: list[tuple[str, int, str]] = []
+    busy = threading.Lock()
+
+    def work(task):
+        def fn(frame):
+            assert busy.acquire(blocking=False), "two jobs at once"
+            try:
+                log.append((task, frame.index, threading.current_thread().name))
+                time.sleep(0.02)
+                if task == "depth" and frame.index == 3:
+                    raise ValueError(f"frame {frame.index}: bad depth output")
+                return (task, frame.index)
+            finally:
+                busy.release()
+        return fn
+
+    pf = Prefetch({"depth": work("depth"), "prior": work("prior")})
+    order = []
+    for i in range(1, 5):
+        order.append(("depth", i))
+        if i % 2 == 0:
+            order.append(("prior", i))
+        for task, count in order[-2:]:
+            pf.submit(task, count, _frame(count))  # re-submitting a queued job is a no-op
+    with pf.open():
+        deadline = time.time() + 10
+        while len(log) < len(order) and time.time() < deadline:
+            time.sleep(0.01)
+    pf.settle()
+    assert [(t, i) for t, i, _ in log] == order
+    assert all(name == "mope-prefetch" for _, _, name in log)
+    for task, i in order:
+        if (task, i) == ("depth", 3):
+            with pytest.raises(ValueError, match="frame 3: bad depth output"):
+                pf.take(task, i, _frame(i))
+            continue
+        r = pf.take(task, i, _frame(i))
+        assert r.value == (task, i) and r.how == "ahead" and r.ms >= 19.0
+    assert pf.counts == {"depth": {"ahead": 4, "waited": 0, "in_line": 0},
+                         "prior": {"ahead": 2, "waited": 0, "in_line": 0}}
+    assert (pf.ahead, pf.waited, pf.in_line) == (6, 0, 0)
+    r = pf.take("depth", 5, _frame(5))  # never submitted: in line, in this thread
+    assert r.how == "in_line" and log[-1] == ("depth", 5, threading.current_thread().name)
+    with pytest.raises(ValueError, match="unknown task 'mask'"):
+        pf.submit("mask", 6, _frame(6))
+    pf.shutdown()
+    pf.shutdown()  # idempotent
+    assert not pf._worker.is_alive()
+    with pytest.raises(ValueError, match="no task"):
+        Prefetch({})
+
+
+def test_shutdown_drops_jobs_parked_at_the_closed_gate():
+    calls = []
+    pf = Prefetch({"depth": lambda f: calls.append(f.index)})
+    for i in range(3):
+        pf.submit("depth", i, _frame(i))
+    deadline = time.time() + 10  # the worker picks job 0 and parks at the gate
+    while not pf._jobs["depth", 0][0].running() and time.time() < deadline:
+        time.sleep(0.01)
+    pf.shutdown()
+    assert calls == [] and not pf._worker.is_alive() and pf._jobs == {}
 
 
 def test_an_unclosed_prefetch_does_not_hang_the_interpreter_at_exit():
@@ -115,13 +193,14 @@ def test_an_unclosed_prefetch_does_not_hang_the_interpreter_at_exit():
     pool of concurrent.futures joins its workers at exit; ours is a daemon)."""
     code = ("import numpy as np\n"
             "from mope.data import Frame\n"
-            "from mope.slam.prefetch import PriorPrefetch\n"
+            "from mope.slam.prefetch import Prefetch\n"
             "class P:\n"
             "    def person_probability(self, rgb, frame_index=None, name=None):\n"
             "        return np.zeros(rgb.shape[:2], np.float32)\n"
-            "pf = PriorPrefetch(P())\n"
+            "pf = Prefetch({'prior': lambda f: P().person_probability(f.rgb)})\n"
             "for i in range(3):\n"
-            "    pf.submit(i, Frame(index=i, timestamp=0.0, rgb=np.zeros((2, 2, 3)), depth=None))\n"
+            "    pf.submit('prior', i, Frame(index=i, timestamp=0.0, rgb=np.zeros((2, 2, 3)),\n"
+            "                                depth=None))\n"
             "print('ok')\n")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr[-2000:]
@@ -156,14 +235,14 @@ def test_the_worker_and_the_threads_a_prior_starts_run_at_lower_priority():
             return super().person_probability(rgb, frame_index, name)
 
     pf = PriorPrefetch(NicePrior(), nice=7)
-    pf.submit(1, _frame(1))
+    pf.submit("prior", 1, _frame(1))
     with pf.open():
         deadline = time.time() + 10
         while 1 not in seen and time.time() < deadline:
             time.sleep(0.01)
     pf.settle()
     assert seen[1] == min(base + 7, 19)       # computed on the worker
-    assert pf.take(2, _frame(2)) is not None  # computed in line: the caller's own priority
+    assert pf.take("prior", 2, _frame(2)).how == "in_line"  # in line: the caller's priority
     assert seen[2] == base
     pf.shutdown()
 

@@ -270,7 +270,7 @@ def test_person_prior_prefetch_runs_in_order_during_mapping_and_feeds_the_right_
     assert [c[0] for c in calls] == [seq[i].index for i in due]
     on_worker = [c for c in calls if c[1] != main]
     # the gate opens only around map_keyframe (set just before the flag, so check both)
-    assert all(c[1].startswith("mope-person-prior") and c[3] for c in on_worker)
+    assert all(c[1] == "mope-prefetch" and c[3] for c in on_worker)
     assert all(not c[2] for c in calls if c[1] == main)
     if ahead:  # frame 0 is a keyframe: its mapping computes the next due frames' priors
         pf = system.prefetch

@@ -71,13 +71,17 @@ class MonoDepth:
         d = np.asarray(frame.depth, np.float32)
         return np.where(np.isfinite(d) & (d > 0), d, np.nan).astype(np.float32)
 
-    def metric_frame(self, frame: Frame, render, posterior) -> Frame:
+    def metric_frame(self, frame: Frame, render, posterior, prediction: np.ndarray | None = None,
+                     network_ms: float | None = None, ran: str | None = None) -> Frame:
         """The frame with ``depth`` replaced by metric depth (H, W) float32 m, 0 = invalid.
 
         ``render``: the map rendered at the predicted pose (``.depth``, ``.alpha`` (h, w)
         tensors); ``posterior``: the ``PosteriorState`` (its committed posterior is the
-        previous frame's, None before the first frame)."""
-        pred = self.prediction(frame)
+        previous frame's, None before the first frame). ``prediction``: the frame's raw
+        prediction when it was computed already (``prediction(frame)``, e.g. on the prefetch
+        worker); ``network_ms`` and ``ran`` ("ahead", "waited", "in_line"): how long the network
+        took for it and where, recorded in ``history``."""
+        pred = self.prediction(frame) if prediction is None else prediction
         c = self.cfg
         rel = self.kind == "relative"
         if self.kind == "metric":  # work in inverse depth: 1 / D = s * (1 / pred)
@@ -90,6 +94,8 @@ class MonoDepth:
         norm = float(np.median(good)) if rel else 1.0
         pred = (pred / norm).astype(np.float32)
         entry = {"frame": frame.index, "pixels": 0, "fallback": False, "masked": 0.0}
+        if self.network is not None:
+            entry.update(network_ms=network_ms, ran=ran)
         hw = tuple(render.alpha.shape)
         small = _area(np.nan_to_num(pred, nan=0.0).astype(np.float32), hw)
         small_ok = _area(np.isfinite(pred).astype(np.float32), hw) > 0.999
@@ -137,15 +143,24 @@ class MonoDepth:
     def summary(self) -> dict:
         """metrics.json's ``depth_alignment``: kind, frames, frames that kept the previous
         (s, t), mean fraction of aligned pixels set invalid, first and last (s, t), and the
-        per-frame ``s`` and ``t`` (1 / D = s * pred + t; metric models: pred = 1 / output)."""
+        per-frame ``s`` and ``t`` (1 / D = s * pred + t; metric models: pred = 1 / output).
+        With a network also ``network_ms_mean`` (its inference per frame, wall time on the
+        thread that ran it) and ``network_ran`` (frames whose output the prefetch worker had
+        computed ahead, that the main thread waited for, or that were computed in line)."""
         h = self.history
-        return {"kind": self.kind, "network": None if self.network is None else
-                str(self.network.path), "frames": len(h),
-                "fallback_frames": sum(bool(e["fallback"]) for e in h),
-                "masked_fraction_mean": float(np.mean([e["masked"] for e in h])) if h else None,
-                "first": [h[0]["s"], h[0]["t"]] if h else None,
-                "last": [h[-1]["s"], h[-1]["t"]] if h else None,
-                "s": [e["s"] for e in h], "t": [e["t"] for e in h]}
+        out = {"kind": self.kind, "network": None if self.network is None else
+               str(self.network.path), "frames": len(h),
+               "fallback_frames": sum(bool(e["fallback"]) for e in h),
+               "masked_fraction_mean": float(np.mean([e["masked"] for e in h])) if h else None,
+               "first": [h[0]["s"], h[0]["t"]] if h else None,
+               "last": [h[-1]["s"], h[-1]["t"]] if h else None,
+               "s": [e["s"] for e in h], "t": [e["t"] for e in h]}
+        if self.network is not None:
+            ms = [e["network_ms"] for e in h if e.get("network_ms") is not None]
+            out["network_ms_mean"] = float(np.mean(ms)) if ms else None
+            out["network_ran"] = {k: sum(e.get("ran") == k for e in h)
+                                  for k in ("ahead", "waited", "in_line")}
+        return out
 
 
 def make_depth_source(cfg, device=None) -> MonoDepth | None:

@@ -142,9 +142,10 @@ def run_slam(data: Path, out: Path, cfg: SlamConfig, progress: bool = True,
     completed = False
     state = "failed"
     stop = StopOnSignal()
-    # read ahead so the person prior of the next frames can run during keyframe mapping; a
-    # frame that fails to read is kept as its error and raised when the run reaches it
-    ahead = cfg.semantic.prefetch_frames if system.semantic is not None else 0
+    # read ahead so the person prior and the depth network of the next frames can run during
+    # keyframe mapping; a frame that fails to read is kept as its error and raised when the run
+    # reaches it
+    ahead = system.reads_ahead
     buf: deque = deque()
     read = 0
     try:

@@ -36,7 +36,7 @@ from mope.render import RenderOutput
 from mope.slam.gaussians import EmptyRender, GaussianMap, render_map
 from mope.slam.keyframes import Keyframe, KeyframeDecision, KeyframeManager, decide_keyframe
 from mope.slam.mapper import Mapper
-from mope.slam.prefetch import PriorPrefetch, lower_priority, thread_ids
+from mope.slam.prefetch import Prefetch, lower_priority, thread_ids
 from mope.slam.tracker import Tracker, TrackingState, TrackResult
 
 STAGES = ("depth", "uncertainty", "filter", "tracking", "mapping", "total")
@@ -248,9 +248,13 @@ class System:
         self.cpu_ms = 0.0  # process CPU time (all threads) spent inside process(), summed
         self._sync = self.device.type == "cuda"
         self._ms: dict[str, float] = {k: 0.0 for k in STAGES}  # this frame's stage times
-        self.prefetch: PriorPrefetch | None = None  # made at the first frame it is used for
+        self.prefetch: Prefetch | None = None  # made at the first frame it is used for
         # monocular depth (mope.depth): metric D_t from a network or a relative prior, or None
+        before = thread_ids()
         self.depth_source = make_depth_source(cfg, self.device)
+        if self._network_depth and cfg.semantic.prefetch_frames > 0:  # onnxruntime's intra-op
+            # threads, started with the session, compute the worker's jobs too: they yield alike
+            lower_priority(thread_ids() - before, cfg.semantic.prior_nice)
         self._warm_up_kernels()
 
     def _scaled_camera(self, s: float, name: str) -> Camera:
@@ -291,15 +295,23 @@ class System:
     # ------------------------------------------------------------------ per frame
     def process(self, frame: Frame, upcoming=()) -> FrameResult:
         """One iteration of Algorithm 1. ``upcoming``: the frames that follow, in order, as far
-        as the caller has read them (``run_slam`` reads ``semantic.prefetch_frames`` ahead);
-        their person prior is computed while this frame's keyframe is mapped."""
+        as the caller has read them (``run_slam`` reads ``reads_ahead`` frames ahead); their
+        person prior and depth network output are computed while this frame's keyframe is
+        mapped. An error stops the prefetch worker (its queued jobs are dropped) and is raised."""
+        try:
+            return self._process(frame, upcoming)
+        except BaseException:
+            self._stop_prefetch()
+            raise
+
+    def _process(self, frame: Frame, upcoming) -> FrameResult:
         self._ms = {k: 0.0 for k in STAGES}
         if self._sync:
             torch.cuda.synchronize()
         t0, c0 = time.perf_counter(), time.process_time()
         with torch.no_grad():
             with self._stage("tracking"):
-                self._queue_priors(upcoming)
+                self._queue_ahead(upcoming)
                 s = self._predict()
             if self.depth_source is not None:
                 with self._stage("depth"):
@@ -357,8 +369,22 @@ class System:
 
     def _monocular_depth(self, frame: Frame, s: _FrameState) -> Frame:
         """The frame with metric D_t from mope.depth, aligned to the render at the prediction
-        (before anything reads depth)."""
-        return self.depth_source.metric_frame(frame, s.render, self.posterior)
+        (before anything reads depth). With a network its output may come from the prefetch
+        worker; the ``depth`` stage then still counts the inference (its wall time on the
+        worker) besides the alignment, so it holds the network's cost per frame either way."""
+        if not self._network_depth:
+            return self.depth_source.metric_frame(frame, s.render, self.posterior)
+        if self.prefetch is not None:
+            r = self.prefetch.take("depth", self.frames, frame)
+            pred, ms, how = r.value, r.ms, r.how
+        else:
+            t = time.perf_counter()
+            pred = self.depth_source.prediction(frame)
+            ms, how = (time.perf_counter() - t) * 1000, "in_line"
+        if how == "ahead":  # computed outside this frame's span (in an earlier frame's mapping)
+            self._ms["depth"] += ms
+        return self.depth_source.metric_frame(frame, s.render, self.posterior, prediction=pred,
+                                              network_ms=ms, ran=how)
 
     def _uncertainty(self, frame: Frame, s: _FrameState) -> None:
         """beta_t from the uncertainty model; d_sem, M_sem from the person prior."""
@@ -467,15 +493,41 @@ class System:
     def _wants_prior(self, count: int) -> bool:
         return self.semantic is not None and count % self.cfg.semantic.every == 0
 
-    def _queue_priors(self, upcoming) -> None:
-        """Queue the person prior of the frames after this one (``semantic.prefetch_frames``)."""
-        if self.semantic is None or self.cfg.semantic.prefetch_frames <= 0:
+    @property
+    def _network_depth(self) -> bool:
+        return self.depth_source is not None and self.depth_source.network is not None
+
+    @property
+    def reads_ahead(self) -> int:
+        """How many upcoming frames ``process`` uses (``run_slam`` reads that many ahead):
+        ``semantic.prefetch_frames`` when the person prior or a depth network runs, else 0."""
+        if self.semantic is None and not self._network_depth:
+            return 0
+        return self.cfg.semantic.prefetch_frames
+
+    def _prefetcher(self) -> Prefetch:
+        if self.prefetch is None:
+            tasks = {}
+            if self._network_depth:
+                tasks["depth"] = self.depth_source.prediction
+            if self.semantic is not None:
+                sem = self.semantic
+                tasks["prior"] = lambda f: sem.person_probability(f.rgb, frame_index=f.index)
+            self.prefetch = Prefetch(tasks, self.cfg.semantic.prior_nice)
+        return self.prefetch
+
+    def _queue_ahead(self, upcoming) -> None:
+        """Queue the depth network and the person prior of the frames after this one
+        (``reads_ahead``), per frame in the order ``process`` takes them: depth, then prior."""
+        n = self.reads_ahead
+        if n <= 0:
             return
-        for j, f in enumerate(list(upcoming)[:self.cfg.semantic.prefetch_frames]):
-            if self._wants_prior(self.frames + 1 + j):
-                if self.prefetch is None:
-                    self.prefetch = PriorPrefetch(self.semantic, self.cfg.semantic.prior_nice)
-                self.prefetch.submit(self.frames + 1 + j, f)
+        for j, f in enumerate(list(upcoming)[:n]):
+            count = self.frames + 1 + j
+            if self._network_depth:
+                self._prefetcher().submit("depth", count, f)
+            if self._wants_prior(count):
+                self._prefetcher().submit("prior", count, f)
 
     def _semantic(self, frame: Frame) -> tuple[Tensor | None, Tensor | None]:
         """(d_sem, M_sem) from the person prior, or (None, None) when it is off."""
@@ -483,8 +535,8 @@ class System:
             return None, None
         from mope.uncertainty import person_mask
 
-        q = self.prefetch.take(self.frames, frame) if self.prefetch is not None else \
-            self.semantic.person_probability(frame.rgb, frame_index=frame.index)
+        q = self.prefetch.take("prior", self.frames, frame).value if self.prefetch is not None \
+            else self.semantic.person_probability(frame.rgb, frame_index=frame.index)
         q = torch.as_tensor(q, dtype=torch.float32, device=self.device)
         pc = self.cfg.permanence
         return (semantic_evidence(q, pc.sem_floor, pc.sem_threshold),
@@ -521,12 +573,15 @@ class System:
         self.close()
         return info
 
-    def close(self) -> None:
-        """Stop the prior's worker thread and close the prior (idempotent; ``finish`` calls it,
-        ``run_slam`` also on failure)."""
+    def _stop_prefetch(self) -> None:
         if self.prefetch is not None:
             self.prefetch.shutdown()
             self.prefetch = None
+
+    def close(self) -> None:
+        """Stop the prefetch worker thread and close the prior (idempotent; ``finish`` calls it,
+        ``run_slam`` also on failure)."""
+        self._stop_prefetch()
         if self.semantic is not None:
             self.semantic.close()
 
