@@ -2,7 +2,7 @@
 
     python benchmarks/mono.py [--frames 240] [--width 320] [--height 240] [--seeds 0 1 2]
                               [--scenarios static stop_and_go linger] [--out DIR] [--json OUT]
-                              [--set key=value ...] [--depth-model FILE.onnx]
+                              [--set key=value ...] [--depth-model FILE.onnx] [--warmup-frames 8]
 
 Per scenario and seed, one synthetic sequence (``mope synth --write-relative-prior``) and three
 runs: ``mope-mono`` and ``memoryless-mono`` take depth from the sequence's relative prior
@@ -11,8 +11,19 @@ the map every frame), or from ``--depth-model`` when given; ``mope-rgbd`` takes 
 Printed: ATE after Sim(3) alignment (cm; all three, so they compare), the scale drift (the
 Sim(3) scale of the first third against the last third of the trajectory, |s_last/s_first - 1|;
 the RGB-D row shows how much of it is tracking noise), ghost-region PSNR, ms per frame (and the
-``depth`` stage's share), and a summary over the seeds. The full size (320x240, 240 frames, 3
-seeds, 3 scenarios) takes about an hour on 2 cores.
+``depth`` stage's share), a summary over the seeds (means) and the targets, each with its
+value and PASS / FAIL:
+
+* static: mope-mono ATE <= 2x mope RGB-D's;
+* stop_and_go, linger: mope-mono ATE <= 0.85x memoryless-mono's;
+* every scenario: mope-mono scale drift <= 5 % (stated for 240 frames);
+* stop_and_go, linger: mope-mono ghost PSNR >= memoryless-mono's + 1 dB.
+
+All numbers go to ``--json`` (default ``OUT/mono.json``) and a labelled figure of the four
+measures next to it (same name, ``.png``). Before the timed runs each of the three configs runs
+once untimed on the first ``--warmup-frames`` frames (one-time costs would otherwise fall on the
+first method). The full size (320x240, 240 frames, 3 seeds, 3 scenarios: 27 runs) takes hours on
+2 cores.
 """
 
 from __future__ import annotations
@@ -23,6 +34,9 @@ import sys
 from pathlib import Path
 
 RUNS = ("mope-mono", "memoryless-mono", "mope-rgbd")
+MEASURES = ("ate_sim3_m", "scale_drift", "ghost_psnr_db", "ms_per_frame", "depth_ms_per_frame")
+DYNAMIC = ("stop_and_go", "linger")
+TARGET_FRAMES = 240  # the scale-drift target is stated over this many frames
 
 
 def main(argv=None) -> int:
@@ -33,30 +47,48 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--scenarios", nargs="+", default=["static", "stop_and_go", "linger"])
     ap.add_argument("--out", type=Path, default=Path("bench_out/mono"))
-    ap.add_argument("--json", type=Path, default=None, help="write all numbers here")
+    ap.add_argument("--json", type=Path, default=None,
+                    help="write all numbers here (default OUT/mono.json; the figure goes next "
+                         "to it as .png)")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
-                    help="config overrides for every run, e.g. semantic.kind=none")
+                    help="config overrides for every run, e.g. semantic.kind=none (or as mope "
+                         "run takes them: --semantic.kind none)")
     ap.add_argument("--depth-model", type=Path, default=None,
                     help="ONNX depth network for the mono runs instead of the relative prior")
     ap.add_argument("--depth-model-kind", choices=["relative", "metric"], default="relative")
+    ap.add_argument("--warmup-frames", type=int, default=8,
+                    help="untimed run of each config on this many frames first (0: none)")
     ap.add_argument("--no-progress", action="store_true")
-    a = ap.parse_args(argv)
-
+    from mope.slam.cli import split_slam_flags
     from mope.slam.config import parse_overrides
 
-    overrides = parse_overrides(a.set)
+    argv, slam_flags = split_slam_flags(list(sys.argv[1:] if argv is None else argv))
+    a = ap.parse_args(argv)
+    if a.depth_model is not None and not a.depth_model.is_file():
+        print(f"benchmarks/mono.py: {a.depth_model}: depth model file not found", file=sys.stderr)
+        return 2
+    overrides = {**parse_overrides(a.set), **slam_flags}
+    json_path = a.json if a.json is not None else a.out / "mono.json"
     results: dict = {}
     for scenario in a.scenarios:
         for seed in a.seeds:
             key = f"{scenario}/seed{seed}"
-            results[key] = run_one(a, scenario, seed, overrides)
+            results[key] = run_one(a, scenario, seed, overrides, warm=not results)
             print(table({key: results[key]}), flush=True)
     summary = summarize(results)
-    print("\nsummary over seeds\n" + summary_table(summary))
-    if a.json is not None:
-        a.json.parent.mkdir(parents=True, exist_ok=True)
-        a.json.write_text(json.dumps({"args": {k: str(v) for k, v in vars(a).items()},
-                                      "results": results, "summary": summary}, indent=2) + "\n")
+    print(f"\nsummary over seeds {a.seeds} ({a.frames} frames, {a.width}x{a.height}, depth: "
+          f"{a.depth_model or 'relative prior'})\n" + summary_table(summary))
+    tg = targets(summary, a.frames)
+    print("\ntargets (means over the seeds)\n" + targets_table(tg))
+    json_path.parent.mkdir(parents=True, exist_ok=True)
+    json_path.write_text(json.dumps({"args": {k: str(v) for k, v in vars(a).items()},
+                                     "overrides": overrides, "results": results,
+                                     "summary": summary, "targets": tg}, indent=2) + "\n")
+    fig = json_path.with_suffix(".png")
+    figure(summary, results, fig, f"{a.frames} frames, {a.width}x{a.height}, seeds "
+           f"{' '.join(map(str, a.seeds))}, depth: "
+           f"{a.depth_model.name if a.depth_model else 'relative prior'}")
+    print(f"\nwrote {json_path} and {fig}")
     return 0
 
 
@@ -76,23 +108,31 @@ def sequence(a, scenario: str, seed: int) -> Path:
     return data
 
 
-def run_one(a, scenario: str, seed: int, overrides: dict) -> dict:
-    from mope import eval as ev
-    from mope.slam.api import run_slam
+def configs(a, data: Path, overrides: dict) -> dict:
     from mope.slam.config import SlamConfig, apply_overrides
 
-    data = sequence(a, scenario, seed)
     mono = ({"depth_model": str(a.depth_model), "depth_model_kind": a.depth_model_kind}
             if a.depth_model is not None else
             {"depth_prior": str(data / "depth_prior_relative"), "depth_prior_kind": "relative"})
     cfgs = {"mope-mono": SlamConfig(method="mope", **mono),
             "memoryless-mono": SlamConfig(method="memoryless", **mono),
             "mope-rgbd": SlamConfig(method="mope")}
+    return {k: apply_overrides(c, overrides) for k, c in cfgs.items()}
+
+
+def run_one(a, scenario: str, seed: int, overrides: dict, warm: bool = False) -> dict:
+    from mope import eval as ev
+    from mope.slam.api import run_slam, warm_up
+
+    data = sequence(a, scenario, seed)
+    cfgs = configs(a, data, overrides)
+    if warm and a.warmup_frames > 0:
+        warm_up(data, a.out / "_warmup", list(cfgs.values()), a.warmup_frames, overwrite=True)
     out = {}
     for name, cfg in cfgs.items():
-        cfg = apply_overrides(cfg, overrides)
         run_dir = a.out / "runs" / f"{scenario}_s{seed}" / name
-        res = run_slam(data, run_dir, cfg, progress=not a.no_progress)
+        # overwrite: the script owns these folders (a rerun replaces its runs)
+        res = run_slam(data, run_dir, cfg, progress=not a.no_progress, overwrite=True)
         m, t = res["metrics"], res["timing"]
         ate = ev.evaluate_trajectory(run_dir / "traj_est.txt", data / "groundtruth.txt",
                                      align="sim3")
@@ -101,6 +141,7 @@ def run_one(a, scenario: str, seed: int, overrides: dict) -> dict:
                      "scale_drift": drift["scale_drift"], "ghost_psnr_db": m.get("ghost_psnr_db"),
                      "ms_per_frame": t["ms_per_frame"]["total"],
                      "depth_ms_per_frame": t["ms_per_frame"].get("depth"),
+                     "cpu_ms_per_frame": t.get("cpu_ms_per_frame"),
                      "num_gaussians": m.get("num_gaussians"), "lost_frames": m.get("lost_frames"),
                      "depth_alignment": {k: v for k, v in (m.get("depth_alignment") or {}).items()
                                          if k not in ("s", "t")} or None}
@@ -126,7 +167,7 @@ def table(results: dict) -> str:
 
 
 def summarize(results: dict) -> dict:
-    """Per scenario and run: means over the seeds."""
+    """Per scenario and run: mean (and the per-seed values) of each measure over the seeds."""
     import numpy as np
 
     out: dict = {}
@@ -134,19 +175,20 @@ def summarize(results: dict) -> dict:
         scenario = key.split("/")[0]
         for name, r in runs.items():
             d = out.setdefault(scenario, {}).setdefault(name, {})
-            for k in ("ate_sim3_m", "scale_drift", "ghost_psnr_db", "ms_per_frame"):
+            for k in MEASURES:
                 d.setdefault(k, []).append(r[k])
     for scenario in out.values():
         for name, d in scenario.items():
             for k in list(d):
                 vals = [v for v in d[k] if v is not None]
-                d[k] = {"mean": float(np.mean(vals)) if vals else None, "n": len(vals)}
+                d[k] = {"mean": float(np.mean(vals)) if vals else None, "n": len(vals),
+                        "values": d[k]}
     return out
 
 
 def summary_table(summary: dict) -> str:
     head = (f"{'scenario / run':<34} {'ATE sim3 cm':>11} {'scale drift':>11} {'ghost dB':>9} "
-            f"{'ms/frame':>9}")
+            f"{'ms/frame':>9} {'depth ms':>9}")
     lines = [head, "-" * len(head)]
     for scenario, runs in summary.items():
         for name in RUNS:
@@ -154,8 +196,99 @@ def summary_table(summary: dict) -> str:
             lines.append(f"{scenario + ' ' + name:<34} {_f(d['ate_sim3_m']['mean'], 100):>11} "
                          f"{_f(d['scale_drift']['mean'], 100, 1) + ' %':>11} "
                          f"{_f(d['ghost_psnr_db']['mean']):>9} "
-                         f"{_f(d['ms_per_frame']['mean'], 1, 0):>9}")
+                         f"{_f(d['ms_per_frame']['mean'], 1, 0):>9} "
+                         f"{_f(d['depth_ms_per_frame']['mean'], 1, 1):>9}")
     return "\n".join(lines)
+
+
+def targets(summary: dict, frames: int) -> list[dict]:
+    """The issue's targets on the means over the seeds: one entry per target and scenario run,
+    with ``value``, ``limit`` and ``passed`` (None where a number is missing)."""
+    def mean(sc, run, k):
+        return summary[sc][run][k]["mean"]
+
+    def check(name, sc, value, limit, ok, unit):
+        return {"target": name, "scenario": sc, "value": value, "limit": limit, "unit": unit,
+                "passed": None if value is None or limit is None else bool(ok(value, limit))}
+
+    out = []
+    for sc in summary:
+        a = mean(sc, "mope-mono", "ate_sim3_m")
+        if sc == "static":
+            b = mean(sc, "mope-rgbd", "ate_sim3_m")
+            out.append(check("ATE mope-mono / mope RGB-D <= 2", sc,
+                             None if a is None or not b else a / b, 2.0,
+                             lambda v, lim: v <= lim, "x"))
+        if sc in DYNAMIC:
+            b = mean(sc, "memoryless-mono", "ate_sim3_m")
+            out.append(check("ATE mope-mono / memoryless-mono <= 0.85", sc,
+                             None if a is None or not b else a / b, 0.85,
+                             lambda v, lim: v <= lim, "x"))
+        d = mean(sc, "mope-mono", "scale_drift")
+        out.append(check(f"scale drift mope-mono <= 5 % (over {TARGET_FRAMES} frames"
+                         + ("" if frames == TARGET_FRAMES else f"; this run: {frames}") + ")",
+                         sc, None if d is None else 100 * d, 5.0, lambda v, lim: v <= lim, "%"))
+        if sc in DYNAMIC:
+            g, h = mean(sc, "mope-mono", "ghost_psnr_db"), mean(sc, "memoryless-mono",
+                                                                "ghost_psnr_db")
+            out.append(check("ghost PSNR mope-mono - memoryless-mono >= +1 dB", sc,
+                             None if g is None or h is None else g - h, 1.0,
+                             lambda v, lim: v >= lim, "dB"))
+    return out
+
+
+def targets_table(tg: list[dict]) -> str:
+    lines = []
+    for t in tg:
+        verdict = {True: "PASS", False: "FAIL", None: "n/a"}[t["passed"]]
+        v = "n/a" if t["value"] is None else f"{t['value']:.2f} {t['unit']}"
+        lines.append(f"{verdict:<5} {t['scenario']:<12} {t['target']:<58} {v}")
+    return "\n".join(lines)
+
+
+def figure(summary: dict, results: dict, path: Path, subtitle: str) -> None:
+    """Four panels (ATE Sim(3), scale drift, ghost PSNR, ms per frame): per scenario one bar per
+    run at the mean over the seeds, each seed as a dot; the targets' limits where they are
+    absolute (scale drift 5 %)."""
+    import matplotlib
+
+    matplotlib.use("Agg")  # headless
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    panels = [("ate_sim3_m", 100, "ATE after Sim(3) alignment (cm)"),
+              ("scale_drift", 100, "scale drift |s_last / s_first - 1| (%)"),
+              ("ghost_psnr_db", 1, "ghost-region PSNR (dB)"),
+              ("ms_per_frame", 1, "time per frame (ms)")]
+    scenarios = list(summary)
+    colors = {"mope-mono": "tab:red", "memoryless-mono": "tab:blue", "mope-rgbd": "tab:gray"}
+    fig, axes = plt.subplots(1, 4, figsize=(17, 4.2))
+    x = np.arange(len(scenarios))
+    w = 0.8 / len(RUNS)
+    for ax, (k, scale, label) in zip(axes, panels):
+        for j, name in enumerate(RUNS):
+            means = [summary[sc][name][k]["mean"] for sc in scenarios]
+            pos = x + (j - (len(RUNS) - 1) / 2) * w
+            ax.bar(pos, [np.nan if m is None else m * scale for m in means], w,
+                   color=colors[name], alpha=0.8, label=name)
+            for p, sc in zip(pos, scenarios):
+                vals = [v * scale for v in summary[sc][name][k]["values"] if v is not None]
+                ax.plot([p] * len(vals), vals, "k.", ms=4)
+        if k == "scale_drift":
+            ax.axhline(5.0, color="k", ls="--", lw=1, label="target mope-mono <= 5 %")
+        ax.set_xticks(x, scenarios)
+        ax.set_ylabel(label)
+        ax.set_title(label.split(" (")[0])
+        ax.grid(axis="y", alpha=0.3)
+    axes[0].legend(fontsize=8)
+    axes[1].legend(fontsize=8, handles=[h for h in axes[1].get_legend_handles_labels()[0]
+                                        if h.get_label().startswith("target")])
+    fig.suptitle(f"monocular depth: mope-mono vs memoryless-mono vs mope RGB-D ({subtitle}; "
+                 f"bars: mean over seeds, dots: seeds)", fontsize=10)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 if __name__ == "__main__":
