@@ -212,9 +212,10 @@ class SemanticConfig:
     +4.78 dB against +1.72 / +4.89, ATE ratio 0.84 / 0.91 against 0.84 / 0.95 -- all within the
     run-to-run spread, so the default stays 1."""
     prefetch_frames: int = 8
-    """Compute the person prior of up to this many upcoming frames on a worker thread while a
+    """Compute the person prior (and the depth network's output, with ``depth_model``, also
+    when the prior is off) of up to this many upcoming frames on a worker thread while a
     keyframe is mapped (``run_slam`` reads that many frames ahead; 0 = in line on each frame).
-    The results are those of running it in line: the same calls, in the same order, one at a
+    The results are those of running them in line: the same calls, in the same order, one at a
     time (``mope.slam.prefetch``). Why: on a CPU, MediaPipe's TFLite runtime runs on the core
     that the mapping's Python-bound small-tensor work leaves idle (measured at 320x240 on 2
     cores: 10 frames of the prior beside 10 mapping iterations, 103 of its 104 ms hidden).
@@ -224,8 +225,8 @@ class SemanticConfig:
     arrangement. Keyframes come every ~7 frames at 320x240, so 8 covers the frames between."""
     prior_nice: int = 10
     """Niceness added to the person prior's threads when it is computed ahead
-    (``prefetch_frames`` > 0): the prefetch worker and the threads the segmenter starts (Linux
-    only; 0 = as the process; at most 19). Why: the worker is meant to use only the CPU that
+    (``prefetch_frames`` > 0): the prefetch worker and the threads the segmenter and the depth
+    network (onnxruntime) start (Linux only; 0 = as the process; at most 19). Why: the worker is meant to use only the CPU that
     keyframe mapping leaves idle, and at equal priority it takes a share of both cores whenever
     the mapping's torch threads are busy. The main thread keeps its priority; while it waits for
     a result nothing else of this process competes, so the prior gets the cores unless other
