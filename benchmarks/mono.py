@@ -242,7 +242,7 @@ def targets_table(tg: list[dict]) -> str:
     for t in tg:
         verdict = {True: "PASS", False: "FAIL", None: "n/a"}[t["passed"]]
         v = "n/a" if t["value"] is None else f"{t['value']:.2f} {t['unit']}"
-        lines.append(f"{verdict:<5} {t['scenario']:<12} {t['target']:<58} {v}")
+        lines.append(f"{verdict:<5} {t['scenario']:<12} {t['target']:<64} {v}")
     return "\n".join(lines)
 
 
@@ -271,9 +271,11 @@ def figure(summary: dict, results: dict, path: Path, subtitle: str) -> None:
             pos = x + (j - (len(RUNS) - 1) / 2) * w
             ax.bar(pos, [np.nan if m is None else m * scale for m in means], w,
                    color=colors[name], alpha=0.8, label=name)
-            for p, sc in zip(pos, scenarios):
+            for p, sc, m in zip(pos, scenarios, means):
                 vals = [v * scale for v in summary[sc][name][k]["values"] if v is not None]
                 ax.plot([p] * len(vals), vals, "k.", ms=4)
+                if m is None:  # e.g. ghost PSNR of a scene without people
+                    ax.text(p, 0, "n/a", ha="center", va="bottom", fontsize=7, rotation=90)
         if k == "scale_drift":
             ax.axhline(5.0, color="k", ls="--", lw=1, label="target mope-mono <= 5 %")
         ax.set_xticks(x, scenarios)
