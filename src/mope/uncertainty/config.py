@@ -164,9 +164,9 @@ class SemanticConfig:
     every: int = 1
     """Run the person prior on every this-th frame only (1: every frame)."""
     prefetch_frames: int = 8
-    """Person prior of up to this many upcoming frames computed during mapping (0: in line)."""
+    """Person prior and depth-network output of up to this many upcoming frames computed during mapping (0: in line)."""
     prior_nice: int = 10
-    """Niceness added to the person prior's threads when computed ahead (Linux; 0: none)."""
+    """Niceness added to the prefetch worker's threads (prior, depth network; Linux; 0: none)."""
     sem_threshold: float = 0.35
     """person_check "components": the regions q > this that must hold a pose landmark."""
     mask_threshold: float = 0.5
