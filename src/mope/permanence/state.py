@@ -133,11 +133,13 @@ class PosteriorState:
 
     # ---------------------------------------------------------------------------------------------
     def state_dict(self) -> dict:
-        """Everything needed to resume: config, K, size and the committed frame (CPU tensors)."""
+        """Everything needed to resume: config, K, size and the committed frame (CPU tensors),
+        with its motion history (``motion_history``)."""
         cpu = (lambda x: None if x is None else x.detach().cpu())
-        return {"version": 1, "cfg": self.cfg.to_dict(), "K": cpu(self.K),
+        return {"version": 2, "cfg": self.cfg.to_dict(), "K": cpu(self.K),
                 "height": self.height, "width": self.width,
-                "L": cpu(self._L), "depth": cpu(self._depth), "pose": cpu(self._pose)}
+                "L": cpu(self._L), "depth": cpu(self._depth), "pose": cpu(self._pose),
+                "moved": cpu(self._moved)}
 
     def load_state_dict(self, d: dict) -> None:
         """Restore from ``state_dict()``; the size must match this state's."""
@@ -159,6 +161,8 @@ class PosteriorState:
             self._L = self._check("L", d["L"], (self.height, self.width)).to(self.dtype)
             self._depth = self._check("depth", d["depth"], (self.height, self.width)).to(self.dtype)
             self._pose = self._check("pose", d["pose"], (4, 4)).to(torch.float64)
+        if d.get("moved") is not None:  # version 1 had no motion history
+            self._moved = self._check("moved", d["moved"], (self.height, self.width)).to(self.dtype)
 
     def save(self, path: str | Path) -> None:
         torch.save(self.state_dict(), Path(path))

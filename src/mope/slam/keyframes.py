@@ -9,7 +9,7 @@ model and to re-predict beta), older keyframes keep the beta last predicted for 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from enum import Enum
 from typing import NamedTuple
 
@@ -133,3 +133,42 @@ class KeyframeManager:
     def evidence_set(self) -> list[Keyframe]:
         """The bounded set of keyframes used as cleanup evidence (the last ``evidence_keyframes``)."""
         return self.keyframes[-self.cfg.evidence_keyframes:]
+
+    @property
+    def final(self) -> int:
+        """How many keyframes (the oldest) no longer change while frames are processed: those
+        before the window have no features (beta is not re-predicted) and no pose refinement
+        (``pose_refine`` works on the window). A checkpoint writes them once."""
+        return max(0, len(self.keyframes) - self.cfg.window)
+
+    def state_dict(self, start: int = 0, stop: int | None = None) -> dict:
+        """The keyframes ``start:stop`` as CPU tensors (a checkpoint keeps the final ones,
+        before ``final``, in files of their own)."""
+        return {"start": int(start),
+                "keyframes": [keyframe_state(k) for k in self.keyframes[start:stop]]}
+
+    def load_state_dict(self, d: dict, before: list[dict] = (), device="cpu") -> None:
+        """Restore from ``state_dict(start)``; ``before``: the ``start`` keyframes it left out
+        (as ``keyframe_state`` dicts)."""
+        if len(before) != d["start"]:
+            raise ValueError(f"keyframe store: {len(before)} keyframes given before position "
+                             f"{d['start']}")
+        self.keyframes = [keyframe_from_state(k, device) for k in [*before, *d["keyframes"]]]
+
+
+def keyframe_state(kf: Keyframe) -> dict:
+    """A keyframe as a dict of CPU tensors (None kept), for torch.save."""
+    out = {}
+    for f in fields(Keyframe):
+        v = getattr(kf, f.name)
+        if isinstance(v, Tensor):
+            v = v.detach().cpu()
+            if v.untyped_storage().nbytes() != v.nbytes:  # a view: torch.save writes its storage
+                v = v.clone()
+        out[f.name] = v
+    return out
+
+
+def keyframe_from_state(d: dict, device="cpu") -> Keyframe:
+    return Keyframe(**{f.name: (d[f.name].to(device) if isinstance(d[f.name], Tensor)
+                                else d[f.name]) for f in fields(Keyframe)})

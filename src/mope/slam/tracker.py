@@ -413,3 +413,11 @@ class Tracker:
         self.consecutive_lost = 0
         self.history.append(result.residual)
         self.history = self.history[-self.cfg.residual_history:]
+
+    def state_dict(self) -> dict:
+        """The running statistics (residual history, lost frames in a row), for a checkpoint."""
+        return {"history": list(self.history), "consecutive_lost": self.consecutive_lost}
+
+    def load_state_dict(self, d: dict) -> None:
+        self.history = [float(x) for x in d["history"]]
+        self.consecutive_lost = int(d["consecutive_lost"])

@@ -291,7 +291,8 @@ class UncertaintyModel:
     # --- persistence -----------------------------------------------------------------------------
     def state_dict(self) -> dict:
         return {"config": self.cfg.to_dict(), "mlp": self.mlp.state_dict(),
-                "optimizer": self.optimizer.state_dict(), "steps": self.steps}
+                "optimizer": self.optimizer.state_dict(), "steps": self.steps,
+                "training": self.mlp.training}
 
     def load_state_dict(self, state: dict) -> None:
         for k in ("mlp", "optimizer"):
@@ -305,6 +306,7 @@ class UncertaintyModel:
         self.mlp.load_state_dict(state["mlp"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.steps = int(state.get("steps", 0))
+        self.mlp.train(bool(state.get("training", self.mlp.training)))
 
     def save(self, path) -> None:
         """Write ``state_dict()`` to ``path`` (torch.save)."""
