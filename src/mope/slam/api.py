@@ -80,7 +80,7 @@ def warm_up(data: Path, out: Path, cfgs: list[SlamConfig], frames: int = 8,
 def run_slam(data: Path, out: Path, cfg: SlamConfig, progress: bool = True,
              on_frame: Callable | None = None, *, intrinsics=None, fps: float | None = None,
              overwrite: bool = False, command: list[str] | None = None,
-             overwrite_flag: str = "--overwrite"
+             overwrite_flag: str = "--overwrite", resume: bool = False
              ) -> dict:
     """Run the system on the sequence at ``data`` and write all outputs into ``out``.
 
@@ -95,23 +95,44 @@ def run_slam(data: Path, out: Path, cfg: SlamConfig, progress: bool = True,
     ``traj_est.txt`` (flushed per frame) and writes ``timing.json`` / partial ``metrics.json``.
     SIGINT / SIGTERM (main thread only) stop the run after the current frame: the partial
     outputs are written and RunInterrupted (a KeyboardInterrupt) is raised.
+    Every ``cfg.checkpoint_every`` keyframes, and when stopped by a signal, a checkpoint goes
+    into ``out/checkpoint/`` (``mope.slam.checkpoint``; removed when the run completes).
+    ``resume``: continue the unfinished run in ``out`` from its checkpoint (same ``data`` and
+    configuration; ``intrinsics`` / ``fps`` default to the run's); DataError / ConfigError when
+    there is nothing to resume or the inputs differ.
     Raises DataError (with MONOCULAR_MESSAGE) when the sequence has no depth prior and no
     depth network is configured (``depth_model``).
     """
     from mope.data import DataError
+    from mope.slam import checkpoint
     from mope.slam.runfolder import RunInterrupted, RunRecord, StopOnSignal, prepare_out
     from mope.slam.system import System, pick_device
 
     cfg, prior_off = _without_missing_prior(cfg)
     out = Path(out)
+    ckpt, previous = None, None
+    if resume:
+        ckpt, previous = checkpoint.for_resume(out, Path(data), overwrite)
+        opened = ckpt["loop"]["inputs"]["open"]
+        intrinsics = opened["intrinsics"] if intrinsics is None else intrinsics
+        fps = opened["fps"] if fps is None else fps
     seq = open_for_slam(Path(data), cfg, intrinsics, fps)
     if not seq.has_depth and cfg.depth_model is None:
         raise DataError(f"{data}: {MONOCULAR_MESSAGE}")
     if len(seq) == 0:
         raise DataError(f"{data}: the selection holds no frames")
-    prepare_out(out, Path(data), overwrite, overwrite_flag)
+    device = str(pick_device(cfg.device))
+    inputs = checkpoint.run_inputs(cfg, seq, intrinsics, fps, device)
+    if ckpt is not None:
+        checkpoint.check_inputs(ckpt, out, inputs)
+    else:
+        prepare_out(out, Path(data), overwrite, overwrite_flag)
     out.mkdir(parents=True, exist_ok=True)
-    record = RunRecord(out, Path(data), command, str(pick_device(cfg.device)))
+    record = RunRecord(out, Path(data), command, device)
+    if previous is not None:
+        record.update(started_utc=previous.get("started_utc"),
+                      resumed=[*previous.get("resumed", []),
+                               {"utc": _now(), "after_frames": ckpt["loop"]["next"]}])
     (out / "images").mkdir(exist_ok=True)
     write_json(out / "config.json", config_record(cfg))
     t_load = time.perf_counter()
@@ -120,6 +141,8 @@ def run_slam(data: Path, out: Path, cfg: SlamConfig, progress: bool = True,
               flush=True)
     try:
         system = System(cfg, seq.intrinsics)
+        if ckpt is not None:
+            system.load_state_dict(ckpt["system"], ckpt["keyframes_before"])
     except BaseException as e:
         record.update(state="failed", error=f"{type(e).__name__}: {e}")
         raise
@@ -129,12 +152,21 @@ def run_slam(data: Path, out: Path, cfg: SlamConfig, progress: bool = True,
     n = len(seq)
     k = max(1, cfg.num_overlay_frames)
     sample = sorted({int(round(x)) for x in np.linspace(0, n - 1, min(k, n))})
-    est, gt, ts = {}, {}, {}
-    writer = TrajectoryWriter(out / "traj_est.txt")
+    start, est, gt, ts, traj, wall_before = 0, {}, {}, {}, None, 0.0
+    if ckpt is not None:
+        start, est, gt, ts, traj, wall_before = checkpoint.loop_from_state(ckpt["loop"])
+        checkpoint.remove_stale(out, ckpt["keyframe_chunks"])
+        if progress:
+            print(f"mope run ({cfg.preset}): resuming after frame {start} of {n}",
+                  file=sys.stderr, flush=True)
+    saver = checkpoint.Checkpointer(out, cfg.checkpoint_every,
+                                    ckpt["keyframe_chunks"] if ckpt is not None else None)
+    writer = TrajectoryWriter(out / "traj_est.txt", traj)
     bar = None
     if progress:
         from tqdm import tqdm
-        bar = tqdm(total=n, unit="frame", desc=f"mope run ({cfg.preset})", dynamic_ncols=True)
+        bar = tqdm(total=n, initial=start, unit="frame", desc=f"mope run ({cfg.preset})",
+                   dynamic_ncols=True)
     finish_ms = None
     t_start = time.perf_counter()
     metrics: dict = {}
@@ -147,10 +179,10 @@ def run_slam(data: Path, out: Path, cfg: SlamConfig, progress: bool = True,
     # reaches it
     ahead = system.reads_ahead
     buf: deque = deque()
-    read = 0
+    read = start
     try:
         with stop:
-            for i in range(n):
+            for i in range(start, n):
                 while read < n and read <= i + ahead and \
                         not (buf and isinstance(buf[-1], Exception)):
                     try:
@@ -176,6 +208,11 @@ def run_slam(data: Path, out: Path, cfg: SlamConfig, progress: bool = True,
                                     lost=system.lost_frames, refresh=False)
                 if on_frame is not None:
                     on_frame(i, res)
+                if saver.due(res.is_keyframe, len(system.keyframes)) or \
+                        (stop.signum is not None and saver.every > 0):
+                    saver.write(system, checkpoint.loop_state(
+                        i + 1, est, gt, ts, writer.path.read_text(),
+                        wall_before + time.perf_counter() - t_start, inputs))
                 if stop.signum is not None:  # SIGINT / SIGTERM: stop after this frame
                     break
             if stop.signum is None:
@@ -197,7 +234,7 @@ def run_slam(data: Path, out: Path, cfg: SlamConfig, progress: bool = True,
         writer.close()
         if bar is not None:
             bar.close()
-        wall = time.perf_counter() - t_start
+        wall = wall_before + time.perf_counter() - t_start
         timing = timing_summary(system, len(est), finish_ms, wall)
         timing["completed"] = completed
         write_json(out / "timing.json", timing)
@@ -221,6 +258,8 @@ def run_slam(data: Path, out: Path, cfg: SlamConfig, progress: bool = True,
         write_json(out / "metrics.json", metrics)
         record.update(state=state, frames=len(est), frames_in_sequence=n,
                       lost_frames=system.lost_frames, finished_utc=_now())
+        if completed:
+            checkpoint.remove(out)
     if stop.signum is not None:
         raise RunInterrupted(stop.signum, len(est))
     return {"metrics": metrics, "timing": timing, "out": out}

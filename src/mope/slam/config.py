@@ -308,6 +308,8 @@ class SlamConfig:
     """Resize input images to (W, H) before use (intrinsics follow)."""
     trim_heap_every: int = 10
     """Give the C heap's free pages back to the OS every this many mapped keyframes (0: never)."""
+    checkpoint_every: int = 10
+    """Checkpoint for ``mope run --resume`` every this many keyframes and when stopped (0: never)."""
     eval_every: int = 5
     """Rendering metrics at every this-th frame (and at keyframes)."""
     num_overlay_frames: int = 6
@@ -342,6 +344,7 @@ class SlamConfig:
             "seed": count(0, 2**63 - 1), "depth_source": choice("sensor", "prior"),
             "depth_prior": TEXT, "max_frames": count(1, none=True), "stride": count(1, 10000),
             "start": count(0), "trim_heap_every": count(0, 100000), "eval_every": count(1),
+            "checkpoint_every": count(0, 100000),
             "num_overlay_frames": count(1, 10000),
             "depth_prior_kind": choice("metric", "relative"), "depth_model": TEXT,
             "depth_model_kind": choice("relative", "metric"),

@@ -26,12 +26,13 @@ MONOCULAR_MESSAGE = ("mope run needs a depth prior (sensor depth or --depth-prio
 
 
 class TrajectoryWriter:
-    """TUM trajectory written line by line and flushed, so an interrupted run keeps it."""
+    """TUM trajectory written line by line and flushed, so an interrupted run keeps it.
+    ``start``: the file's text to continue from (a resumed run), instead of the header."""
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, start: str | None = None) -> None:
         self.path = Path(path)
         self._f = open(self.path, "w")
-        self._f.write("# timestamp tx ty tz qx qy qz qw\n")
+        self._f.write("# timestamp tx ty tz qx qy qz qw\n" if start is None else start)
         self._f.flush()
 
     def write(self, timestamp: float, pose_c2w: np.ndarray) -> None:

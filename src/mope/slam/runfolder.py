@@ -4,7 +4,8 @@
 A run folder is identified by its ``run.json``, the first file a run writes. A run goes only into
 an empty (or new) folder or one holding an earlier run of the same input; anything else needs
 ``overwrite``, and replacing a run removes only the files a run writes (RUN_FILES, and the
-known image names under ``images/``), never anything else.
+known image names under ``images/``, and the checkpoint files under ``checkpoint/``), never
+anything else.
 """
 
 from __future__ import annotations
@@ -82,8 +83,12 @@ def prepare_out(out: Path, data: Path, overwrite: bool, flag: str = "--overwrite
 
 
 def remove_run_files(out: Path) -> None:
-    """Remove the files and the images a run writes (by their names); nothing else. A folder
-    of that name that is not a plain folder, or files of other names in it, stay."""
+    """Remove the files, the images and the checkpoint a run writes (by their names); nothing
+    else. A folder of that name that is not a plain folder, or files of other names in it,
+    stay."""
+    from mope.slam import checkpoint
+
+    checkpoint.remove(out)
     for name in RUN_FILES:
         for p in (out / name, out / (name + ".tmp")):  # .tmp: left by a run killed mid-write
             if p.is_file() or p.is_symlink():

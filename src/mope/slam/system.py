@@ -98,6 +98,13 @@ class ConstantVelocity:
         self.last = pose
         self._after_loss = False
 
+    def state_dict(self) -> dict:
+        return {"prev": self.prev, "last": self.last, "after_loss": self._after_loss}
+
+    def load_state_dict(self, d: dict) -> None:
+        self.prev, self.last = d["prev"], d["last"]
+        self._after_loss = bool(d["after_loss"])
+
 
 MIN_SCALED_PX = 8  # smallest mapping / tracking image side: a dense alignment needs pixels
 
@@ -585,6 +592,47 @@ class System:
         self._stop_prefetch()
         if self.semantic is not None:
             self.semantic.close()
+
+    # ------------------------------------------------------------------ checkpoints
+    def state_dict(self, keyframes_from: int = 0) -> dict:
+        """Everything that carries over from one frame to the next (``mope.slam.checkpoint``),
+        as CPU tensors and plain values; between frames only. The keyframes before
+        ``keyframes_from`` are left out (a checkpoint writes those once, apart). The person
+        prior is not in it: the folder prior keeps no state, MediaPipe's tracking state cannot
+        be saved (a resumed run with it is not bit-identical)."""
+        from mope.slam.checkpoint import (depth_source_state, map_state, mapper_state,
+                                          rng_state)
+
+        return {"frames": self.frames, "lost_frames": self.lost_frames,
+                "deferred_in_a_row": self.deferred_in_a_row, "totals": dict(self.totals),
+                "cpu_ms": self.cpu_ms, "map": map_state(self.map),
+                "mapper": mapper_state(self.mapper), "posterior": self.posterior.state_dict(),
+                "keyframes": self.keyframes.state_dict(keyframes_from),
+                "tracker": self.tracker.state_dict(), "motion": self.motion.state_dict(),
+                "uncertainty": self.uncertainty.state_dict(),
+                "depth_source": depth_source_state(self.depth_source),
+                "rng": rng_state(self.device)}
+
+    def load_state_dict(self, d: dict, keyframes_before: list[dict] = ()) -> None:
+        """Restore ``state_dict(keyframes_from)`` into a System made with the same config and
+        camera; ``keyframes_before``: the keyframes it left out (``keyframe_state`` dicts)."""
+        from mope.slam.checkpoint import (load_depth_source_state, load_map_state,
+                                          load_mapper_state, set_rng_state)
+
+        dev = self.device
+        self.frames, self.lost_frames = int(d["frames"]), int(d["lost_frames"])
+        self.deferred_in_a_row = int(d["deferred_in_a_row"])
+        self.totals = {k: float(d["totals"].get(k, 0.0)) for k in STAGES}
+        self.cpu_ms = float(d["cpu_ms"])
+        load_map_state(self.map, d["map"])
+        load_mapper_state(self.mapper, d["mapper"])
+        self.posterior.load_state_dict(d["posterior"])
+        self.keyframes.load_state_dict(d["keyframes"], keyframes_before, dev)
+        self.tracker.load_state_dict(d["tracker"])
+        self.motion.load_state_dict(d["motion"])
+        self.uncertainty.load_state_dict(d["uncertainty"])
+        load_depth_source_state(self.depth_source, d["depth_source"])
+        set_rng_state(d["rng"])
 
     # ------------------------------------------------------------------ helpers for outputs
     def render(self, pose_c2w, full_resolution: bool = True):
