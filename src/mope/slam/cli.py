@@ -45,6 +45,9 @@ class RunArgs:
     overwrite: bool = False
     """Replace what an earlier run wrote in --out (only the files a run writes), whatever input
     it ran on, or write into a non-empty folder that holds no run."""
+    resume: bool = False
+    """Continue the unfinished run in --out from its checkpoint (its --data and config.json
+    are the defaults)."""
     slam: SlamConfig = field(default_factory=SlamConfig)
     """The system's configuration (flags without a prefix, e.g. --preset, --permanence.tau-ins)."""
 
@@ -55,12 +58,21 @@ def _parse_run(argv: list[str]) -> RunArgs:
     from mope.errors import deferred_checks, recheck
 
     base = _base_config(argv)
+    data_default = None
+    if "--resume" in argv:  # the run's own input and configuration are the defaults
+        data_default, run_cfg = _resume_defaults(_flag_value(argv, "--out"))
+        if _flag_value(argv, "--config") is None and _flag_value(argv, "--preset") is None:
+            base = run_cfg
     # the config's booleans take an explicit value (--ablation.opacity-decay False), as in its
     # config files; the run's own switches are flags (--no-progress, --verbose), as elsewhere
     spec = Annotated[SlamConfig, tyro.conf.arg(name=""), tyro.conf.FlagConversionOff]
+    data = ("data", Annotated[Path, tyro.conf.arg(help=_doc("data"))])
+    if data_default is not None:
+        data = (*data, field(default=data_default))
     Args = dataclasses.make_dataclass("RunArgs", [
-        ("data", Annotated[Path, tyro.conf.arg(help=_doc("data"))]),
+        *([data] if data_default is None else []),
         ("out", Annotated[Path, tyro.conf.arg(help=_doc("out"))]),
+        *([data] if data_default is not None else []),
         ("config", Annotated[Path | None, tyro.conf.arg(help=_doc("config"))], None),
         ("progress", Annotated[bool, tyro.conf.arg(help=_doc("progress"))], True),
         ("intrinsics", Annotated[str | None, tyro.conf.arg(help=_doc("intrinsics"),
@@ -69,6 +81,7 @@ def _parse_run(argv: list[str]) -> RunArgs:
         ("fps", Annotated[float | None, tyro.conf.arg(help=_doc("fps"))], None),
         ("verbose", Annotated[bool, tyro.conf.arg(help=_doc("verbose"))], False),
         ("overwrite", Annotated[bool, tyro.conf.arg(help=_doc("overwrite"))], False),
+        ("resume", Annotated[bool, tyro.conf.arg(help=_doc("resume"))], False),
         ("slam", spec, field(default_factory=lambda: base)),
     ])
     Args.__doc__ = RunArgs.__doc__
@@ -81,7 +94,31 @@ def _parse_run(argv: list[str]) -> RunArgs:
         a = tyro.cli(Args, args=argv, prog="mope run")
     recheck(a.slam)
     return RunArgs(a.data, a.out, a.config, a.progress, a.intrinsics, a.fps, a.verbose,
-                   a.overwrite, a.slam)
+                   a.overwrite, a.resume, a.slam)
+
+
+def _flag_value(argv: list[str], flag: str) -> str | None:
+    for i, a in enumerate(argv):
+        if a == flag and i + 1 < len(argv):
+            return argv[i + 1]
+        if a.startswith(flag + "="):
+            return a.split("=", 1)[1]
+    return None
+
+
+def _resume_defaults(out: str | None) -> tuple[Path | None, SlamConfig]:
+    """``--resume``: the input of the run in --out (its run.json) and its configuration (its
+    config.json); DataError when --out holds no run."""
+    from mope.data import DataError
+    from mope.slam.runfolder import read_run_json
+
+    if out is None:
+        return None, SlamConfig()  # the parser reports the missing --out
+    info = read_run_json(Path(out))
+    if info is None or not isinstance(info.get("data"), str):
+        raise DataError(f"--out {out}: holds no mope run to resume (no run.json)")
+    cfg = Path(out) / "config.json"
+    return Path(info["data"]), load_config(cfg) if cfg.is_file() else SlamConfig()
 
 
 def _base_config(argv: list[str]) -> SlamConfig:
@@ -192,7 +229,9 @@ def _doc(name: str) -> str:
             "verbose": "Show the native log lines of the person prior's runtime (TFLite / absl), "
                        "hidden by default.",
             "overwrite": "Replace what an earlier run wrote in --out (only the files a run "
-                         "writes), whatever input it ran on."}[name]
+                         "writes), whatever input it ran on.",
+            "resume": "Continue the unfinished run in --out from its last checkpoint (its "
+                      "--data and config.json are the defaults; others are refused)."}[name]
 
 
 #: exit status of a run that lost more than half of its frames (outputs are written)
@@ -214,10 +253,14 @@ def run_main(argv: list[str] | None = None) -> int:
         semantic.QUIET_NATIVE_LOGS = not args.verbose
         res = run_slam(args.data, args.out, args.slam, progress=args.progress,
                        intrinsics=args.intrinsics, fps=args.fps, overwrite=args.overwrite,
-                       command=["mope", "run", *argv])
+                       command=["mope", "run", *argv], resume=args.resume)
     except RunInterrupted as e:
+        from mope.slam.checkpoint import STATE, folder
+
+        more = (f"; continue with: mope run --resume --out {args.out}"
+                if (folder(args.out) / STATE).is_file() else "")
         print(f"mope run: interrupted ({e}); partial outputs in {args.out} "
-              f"(run.json: interrupted)", file=sys.stderr)
+              f"(run.json: interrupted){more}", file=sys.stderr)
         return e.exit_code
     except user_errors() as e:
         print(f"mope run: error: {describe(e)}", file=sys.stderr)
