@@ -188,13 +188,18 @@ def test_nothing_to_resume_is_refused_in_one_line(seq, tmp_path, capsys):
     assert rc == 2 and str(folder(out) / STATE) in err and len(err.strip().splitlines()) == 1, err
 
 
-def test_a_new_run_or_overwrite_removes_the_checkpoint(seq, tmp_path):
+def test_a_new_run_needs_overwrite_to_replace_a_resumable_one(seq, tmp_path):
     out = tmp_path / "r"
     with pytest.raises(RunInterrupted):
         run_slam(seq, out, apply_overrides(SlamConfig(), {**FAST, "max_frames": 3}),
                  progress=False, on_frame=_interrupt_at(0))
     (folder(out) / "notes.txt").write_text("mine")
-    run_slam(seq, out, apply_overrides(SlamConfig(), {**FAST, "max_frames": 2}), progress=False)
+    small = apply_overrides(SlamConfig(), {**FAST, "max_frames": 2})
+    with pytest.raises(FileExistsError, match="--resume"):
+        run_slam(seq, out, small, progress=False)
+    assert (folder(out) / STATE).is_file()
+    run_slam(seq, out, small, progress=False, overwrite=True)
+    # the checkpoint's own files are gone, nothing else
     assert sorted(p.name for p in folder(out).iterdir()) == ["notes.txt"]
 
 

@@ -320,7 +320,9 @@ def check_inputs(ckpt: dict, out: Path, now: dict) -> None:
     from mope.errors import ConfigError
 
     was = ckpt["loop"]["inputs"]
-    diff = _first_difference(was["config"], now["config"], "")
+    # how often checkpoints are written changes nothing else: a resumed run may change it
+    diff = _first_difference({**was["config"], "checkpoint_every": None},
+                             {**now["config"], "checkpoint_every": None}, "")
     if diff is not None:
         key, a, b = diff
         raise ConfigError(f"--resume: the configuration differs from the run's in {out}: {key} "
@@ -330,6 +332,11 @@ def check_inputs(ckpt: dict, out: Path, now: dict) -> None:
         raise DataError(f"--resume: the sequence differs from the run's in {out}: camera "
                         f"{now['camera']} and {now['frames']} frames, the run had "
                         f"{was['camera']} and {was['frames']} frames")
+    cfg = now["config"]
+    if cfg["ablation"]["semantic_prior"] and cfg["semantic"]["kind"] == "mediapipe":
+        print("mope: warning: --resume with the MediaPipe person prior: its tracking state is "
+              "not in the checkpoint, so the result will not be bit-identical to an "
+              "uninterrupted run", file=sys.stderr)
     for key, what in (("device", "device"), ("threads", "torch thread count"),
                       ("git_revision", "code revision")):
         if was.get(key) is not None and now.get(key) is not None and was[key] != now[key]:

@@ -383,12 +383,12 @@ def _demo(a: DemoArgs, argv: list[str]) -> int:
                              height=a.height, seed=a.seed, overwrite=True, progress=a.progress))
     rows = {}
     methods = ("mope", "memoryless")
+    # no checkpoints: a stopped demo is run again, not resumed (mope run --resume)
+    cfgs = [preset_config(m, {"checkpoint_every": 0}) for m in methods]
     # both run in this process, one after the other: a short untimed run of each first, so
     # that the ms/frame column compares the methods and not who ran first
-    warm_up(data, a.out / "warmup", [preset_config(m) for m in methods], a.warmup_frames,
-            overwrite=a.overwrite)
-    for method in methods:
-        cfg = preset_config(method)
+    warm_up(data, a.out / "warmup", cfgs, a.warmup_frames, overwrite=a.overwrite)
+    for method, cfg in zip(methods, cfgs):
         res = run_slam(data, a.out / method, cfg, progress=a.progress,
                        overwrite=a.overwrite, command=["mope", "demo", *argv],
                        overwrite_flag="--overwrite")

@@ -79,6 +79,11 @@ def prepare_out(out: Path, data: Path, overwrite: bool, flag: str = "--overwrite
             raise FileExistsError(f"--out {out}: holds a run of another input "
                                   f"({info.get('data')}); choose another folder, or pass "
                                   f"{flag} to replace it")
+        from mope.slam.checkpoint import STATE, folder
+
+        if info.get("state") != "completed" and (folder(out) / STATE).is_file():
+            raise FileExistsError(f"--out {out}: holds an unfinished run with a checkpoint; "
+                                  f"continue it with --resume, or pass {flag} to start again")
     remove_run_files(out)
 
 

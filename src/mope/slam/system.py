@@ -597,7 +597,8 @@ class System:
     def state_dict(self, keyframes_from: int = 0) -> dict:
         """Everything that carries over from one frame to the next (``mope.slam.checkpoint``),
         as CPU tensors and plain values; between frames only. The keyframes before
-        ``keyframes_from`` are left out (a checkpoint writes those once, apart). The person
+        ``keyframes_from`` are left out (a checkpoint writes those once, apart). It holds the
+        live tensors on CPU: write it (torch.save) before the next frame. The person
         prior is not in it: the folder prior keeps no state, MediaPipe's tracking state cannot
         be saved (a resumed run with it is not bit-identical)."""
         from mope.slam.checkpoint import (depth_source_state, map_state, mapper_state,
