@@ -208,11 +208,10 @@ def test_system_state_round_trip_gives_the_same_next_frame(seq):
     the same pose, posterior, uncertainty and map; a persistent map optimiser (``Mapper.opt``)
     is rebuilt on the loaded map's parameters with its moments."""
     from mope.data.sequence import open_sequence
-    from mope.slam.config import resolve
     from mope.slam.keyframes import keyframe_state
     from mope.slam.system import System
 
-    cfg = resolve(apply_overrides(SlamConfig(), FAST))
+    cfg = apply_overrides(SlamConfig(), FAST)
     s = open_sequence(seq)
     a = System(cfg, s.intrinsics, "cpu")
     for i in range(7):
