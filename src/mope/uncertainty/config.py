@@ -164,7 +164,7 @@ class SemanticConfig:
     every: int = 1
     """Run the person prior on every this-th frame only (1: every frame)."""
     prefetch_frames: int = 8
-    """Person prior and depth-network output of up to this many upcoming frames computed during mapping (0: in line)."""
+    """Upcoming frames whose person prior and network depth are computed during mapping (0: none)."""
     prior_nice: int = 10
     """Niceness added to the prefetch worker's threads (prior, depth network; Linux; 0: none)."""
     sem_threshold: float = 0.35
