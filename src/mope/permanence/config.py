@@ -44,7 +44,7 @@ class PermanenceConfig:
     """Absolute part of the warp's occlusion tolerance (m)."""
     filter_scale: float = 1.0
     """Resolution factor of the warp (1 = image resolution, 0.5 = half, ...)."""
-    semantic_needs_motion: bool = False
+    semantic_needs_motion: bool = True
     """d_sem and M_sem count only where the surface was once seen arriving (the motion history)."""
     warp_backend: str = "auto"
     """Warp implementation: "auto" (C++ kernel for float32 CPU, else torch), "torch", "cpu"."""
