@@ -201,6 +201,8 @@ class MappingConfig:
     """... of the opacity logits."""
     lr_colors: float = 5e-3
     """... of the colours."""
+    keep_optimizer_state: bool = True
+    """Keep one Adam and its moments across keyframes and densification (off: a fresh one each)."""
     color_depth_mix: float = 0.5
     """alpha: loss = alpha * L_rgb + (1 - alpha) * L_depth (0.5; 0.8 for TUM)."""
     ssim_weight: float = 0.2
@@ -252,7 +254,8 @@ class MappingConfig:
             "scale_factor": num(0, lo_open=True),
             "iterations": count(0, MAX_ITERATIONS), "first_iterations": count(0, MAX_ITERATIONS),
             "lr_means": lr, "lr_log_scales": lr, "lr_quats": lr, "lr_opacity": lr,
-            "lr_colors": lr, "color_depth_mix": fraction, "ssim_weight": fraction,
+            "lr_colors": lr, "keep_optimizer_state": FLAG, "color_depth_mix": fraction,
+            "ssim_weight": fraction,
             "min_mapping_weight": num(0), "max_mapping_weight": num(0, lo_open=True),
             "uncertainty_steps": count(0, 1000), "frame_uncertainty_steps": count(0, 1000),
             "densify_every": count(1, MAX_ITERATIONS), "densify_grad": num(0),

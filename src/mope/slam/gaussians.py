@@ -1,8 +1,9 @@
 """The 3D Gaussian map: parameters as leaf tensors on the system device, add/remove, densify/prune,
 and the 3DGS PLY layout (x y z nx ny nz f_dc_0..2 f_rest_* opacity scale_0..2 rot_0..3).
 
-Optimiser state is not kept here: the mapper creates a fresh Adam per mapping call, so adding or
-removing Gaussians never has to patch optimiser moments (simple, and cheap at our map sizes).
+Optimiser state is not kept here, but the map records where each of its rows came from since the
+last ``take_row_origin`` (an earlier row or a new one), so that the mapper can carry Adam's moments
+across additions, removals and densification (``Mapper.sync_optimizer``).
 """
 
 from __future__ import annotations
@@ -31,6 +32,8 @@ class GaussianMap:
         z = lambda *s: torch.zeros(*s, dtype=torch.float32, device=self.device)  # noqa: E731
         self.means, self.quats, self.log_scales = z(0, 3), z(0, 4), z(0, 3)
         self.opacity_logits, self.colors = z(0), z(0, 3)
+        self._origin: Tensor | None = None  # None: no row edit since the last take_row_origin
+        self._origin_base = 0
         self._leaf()
 
     # ------------------------------------------------------------------ basics
@@ -40,6 +43,28 @@ class GaussianMap:
 
     def __len__(self) -> int:
         return int(self.means.shape[0])
+
+    def _record(self, keep: Tensor | None, n_new: int) -> None:
+        """Note a row edit: the rows ``keep`` (index or mask over the current rows; None: all)
+        stay in order, then ``n_new`` new rows follow. Call before the parameters change."""
+        n = len(self)
+        if self._origin is None:
+            self._origin = torch.arange(n, device=self.device)
+            self._origin_base = n
+        origin = self._origin if keep is None else self._origin[keep.to(self.device)]
+        self._origin = torch.cat([origin, torch.full((n_new,), -1, dtype=torch.long,
+                                                     device=self.device)])
+
+    def take_row_origin(self) -> tuple[Tensor | None, int]:
+        """(origin, base) since the last call, and start afresh: origin (N,) long gives each
+        current row's index among the ``base`` rows of then, -1 for a row added since; None when
+        no rows were added or removed (base: the current N). Only edits through add, remove,
+        append_params and densify/prune are recorded (assigning the tensors is not)."""
+        origin, base = self._origin, self._origin_base
+        self._origin = None
+        if origin is None or origin.shape[0] != len(self):
+            return None, len(self)
+        return origin, base
 
     @property
     def params(self) -> dict[str, Tensor]:
@@ -79,6 +104,7 @@ class GaussianMap:
         new = {"means": means, "quats": quats.detach().to(dev, f32),
                "log_scales": scales.clamp_min(1e-6).log(), "opacity_logits": torch.logit(op),
                "colors": colors.detach().to(dev, f32).clamp(0, 1)}
+        self._record(None, M)
         for name in PARAMS:
             setattr(self, name, torch.cat([getattr(self, name).detach(), new[name]], 0))
         self._leaf()
@@ -86,6 +112,7 @@ class GaussianMap:
     def remove(self, mask: Tensor) -> None:
         """Remove the Gaussians where ``mask`` (N,) bool is True."""
         keep = ~mask.to(self.device)
+        self._record(keep, 0)
         for name in PARAMS:
             setattr(self, name, getattr(self, name).detach()[keep])
         self._leaf()
@@ -95,6 +122,8 @@ class GaussianMap:
         return {name: getattr(self, name).detach()[idx].clone() for name in PARAMS}
 
     def append_params(self, p: dict[str, Tensor]) -> None:
+        """Append Gaussians given by their parameters (as ``select`` returns them)."""
+        self._record(None, int(p["means"].shape[0]))
         for name in PARAMS:
             setattr(self, name, torch.cat([getattr(self, name).detach(), p[name]], 0))
         self._leaf()

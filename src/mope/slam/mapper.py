@@ -90,6 +90,9 @@ class Mapper:
         self.tracking = tracking if tracking is not None else TrackingConfig()
         self.stats = {"inserted": 0, "skipped_insertions": 0, "decayed": 0, "densified": 0,
                       "pruned": 0, "pose_refinements": 0}
+        # the run's Adam (keep_optimizer_state); its rows follow the map's (sync_optimizer)
+        self.opt: torch.optim.Adam | None = self._optimizer() if cfg.keep_optimizer_state \
+            else None
 
     # ------------------------------------------------------------------ (1) + (2) insertion
     def insert(self, kf: Keyframe) -> dict:
@@ -162,16 +165,59 @@ class Mapper:
         self.unc.train_step(feats, r.color, rgb, r.depth, depth, r.alpha,
                             iters=self.cfg.frame_uncertainty_steps)
 
-    def _optimizer(self) -> torch.optim.Optimizer:
+    def _optimizer(self) -> torch.optim.Adam:
         c = self.cfg
         m = self.map
+        # one parameter per group, named after the map's attribute (sync_optimizer)
         return torch.optim.Adam([
-            {"params": [m.means], "lr": c.lr_means},
-            {"params": [m.log_scales], "lr": c.lr_log_scales},
-            {"params": [m.quats], "lr": c.lr_quats},
-            {"params": [m.opacity_logits], "lr": c.lr_opacity},
-            {"params": [m.colors], "lr": c.lr_colors},
+            {"params": [m.means], "lr": c.lr_means, "name": "means"},
+            {"params": [m.log_scales], "lr": c.lr_log_scales, "name": "log_scales"},
+            {"params": [m.quats], "lr": c.lr_quats, "name": "quats"},
+            {"params": [m.opacity_logits], "lr": c.lr_opacity, "name": "opacity_logits"},
+            {"params": [m.colors], "lr": c.lr_colors, "name": "colors"},
         ], eps=1e-15)
+
+    def sync_optimizer(self) -> None:
+        """Point ``self.opt`` at the map's current leaves and move their state along, as gsplat's
+        strategy ops do: the moment rows of surviving Gaussians follow them, rows of Gaussians
+        added since (insertion, clone, split children) start at zero, and each parameter's
+        ``step`` count stays. State whose rows do not match the map's record is dropped (that
+        parameter starts afresh)."""
+        if self.opt is None:
+            return
+        origin, base = self.map.take_row_origin()
+        n = len(self.map)
+        for group in self.opt.param_groups:
+            old = group["params"][0]
+            new = getattr(self.map, group["name"])
+            state = self.opt.state.pop(old, None)
+            group["params"][0] = new
+            if not state:
+                continue
+            rows = state["exp_avg"].shape[0]
+            if origin is None and rows == n:
+                moved = {}
+            elif origin is not None and rows == base:
+                known = origin >= 0
+                moved = {}
+                for key in ("exp_avg", "exp_avg_sq"):
+                    v = state[key]
+                    out = torch.zeros((n,) + tuple(v.shape[1:]), dtype=v.dtype, device=v.device)
+                    out[known] = v[origin[known]]
+                    moved[key] = out
+            else:
+                continue
+            state.update(moved)
+            self.opt.state[new] = state
+
+    def _reset_momentum(self, name: str, rows: Tensor) -> None:
+        """Zero the first moment of ``rows`` (N,) bool of the map parameter ``name``."""
+        if self.opt is None:
+            return
+        self.sync_optimizer()
+        state = self.opt.state.get(getattr(self.map, name))
+        if state:
+            state["exp_avg"][rows.to(state["exp_avg"].device)] = 0
 
     def optimise(self, keyframes: list[Keyframe], iterations: int, train_uncertainty: bool = True,
                  densify: bool = True) -> float:
@@ -180,7 +226,10 @@ class Mapper:
         if len(self.map) == 0 or not keyframes or iterations <= 0:
             return math.nan
         cfg = self.cfg
-        opt = self._optimizer()
+        keep = self.opt is not None
+        if keep:
+            self.sync_optimizer()
+        opt = self.opt if keep else self._optimizer()
         grad_acc = torch.zeros(len(self.map), device=self.map.device)
         n_acc = 0
         last = math.nan
@@ -198,7 +247,10 @@ class Mapper:
             last = float(loss.detach())
             if densify and (it + 1) % cfg.densify_every == 0 and it + 1 < iterations:
                 self.densify_and_prune(grad_acc / max(n_acc, 1))
-                opt = self._optimizer()
+                if keep:
+                    self.sync_optimizer()
+                else:
+                    opt = self._optimizer()
                 grad_acc = torch.zeros(len(self.map), device=self.map.device)
                 n_acc = 0
         return last
@@ -280,6 +332,12 @@ class Mapper:
             n = int((new < op).sum())
             if n:
                 self.map.set_opacity(new)
+                # The decay overrules the loss on those rows, and their opacity momentum is that
+                # of the loss's trajectory (raising an opacity the photometry still wanted): it
+                # would carry them back up, so it is zeroed. Their second moment stays, the scale
+                # of their gradients; zeroing it too would make their next steps ~3x lr
+                # (1 - b1) / sqrt(1 - b2), which undoes the decay fastest.
+                self._reset_momentum("opacity_logits", new < op)
         self.stats["decayed"] += n
         return n
 
