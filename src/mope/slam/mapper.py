@@ -73,7 +73,8 @@ def insertion_candidates(depth: Tensor, keep: Tensor, render_alpha: Tensor, rend
 
 
 class Mapper:
-    """Owns nothing but references: the map, the uncertainty model, intrinsics at mapping res."""
+    """Owns the map's Adam (``self.opt``, with keep_optimizer_state) and references: the map, the
+    uncertainty model, intrinsics at mapping resolution."""
 
     def __init__(self, gmap: GaussianMap, uncertainty, K_map: Tensor, width: int, height: int,
                  cfg: MappingConfig, perm: PermanenceConfig, ablation: AblationConfig,
@@ -222,7 +223,9 @@ class Mapper:
     def optimise(self, keyframes: list[Keyframe], iterations: int, train_uncertainty: bool = True,
                  densify: bool = True) -> float:
         """Adam on the map over ``iterations`` random keyframes of ``keyframes`` (poses fixed).
-        Densify/prune every ``densify_every`` iterations. Returns the last loss."""
+        Densify/prune every ``densify_every`` iterations. Returns the last loss. The Adam is
+        ``self.opt``, carried over from call to call, or with keep_optimizer_state off a fresh
+        one per call and after each densification."""
         if len(self.map) == 0 or not keyframes or iterations <= 0:
             return math.nan
         cfg = self.cfg
@@ -335,8 +338,8 @@ class Mapper:
                 # The decay overrules the loss on those rows, and their opacity momentum is that
                 # of the loss's trajectory (raising an opacity the photometry still wanted): it
                 # would carry them back up, so it is zeroed. Their second moment stays, the scale
-                # of their gradients; zeroing it too would make their next steps ~3x lr
-                # (1 - b1) / sqrt(1 - b2), which undoes the decay fastest.
+                # of their gradients: zeroed too, their next steps would be up to
+                # (1 - b1) / sqrt(1 - b2) ~ 3x lr, the largest in the map, undoing the decay.
                 self._reset_momentum("opacity_logits", new < op)
         self.stats["decayed"] += n
         return n
