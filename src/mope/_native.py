@@ -2,8 +2,11 @@
 C heap's free pages back to the OS.
 
 Used by the rasteriser (``mope.render._cpu``) and the permanence warp (``mope.permanence.warp``).
+The kernels include the shared headers under ``INCLUDE_DIR`` (``mope/csrc/include``: SIMD
+helpers, the thread pool, small matrix operations) as ``"mope/<name>.h"``.
 The build directory is ``$MOPE_CACHE/torch_extensions/<hash>`` (``MOPE_CACHE`` defaults to
-``~/.cache/mope``) where the hash covers the sources, the torch version and the compiler flags, so
+``~/.cache/mope``) where the hash covers the sources, the shared headers, the torch version and
+the compiler flags, so
 every process (pytest included) reuses one build per kernel; torch's ``cpp_extension.load`` takes a
 file lock in that directory, so concurrent first builds do not clash.
 
@@ -29,6 +32,9 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import torch
+
+#: The kernels' shared headers (on every build's include path, and part of every cache key).
+INCLUDE_DIR = Path(__file__).parent / "csrc" / "include"
 
 _lock = threading.Lock()
 _modules: dict[str, object] = {}
@@ -70,12 +76,20 @@ def compiler() -> str | None:
     return None
 
 
+def headers() -> list[Path]:
+    """The shared header files under ``INCLUDE_DIR``, sorted."""
+    return sorted(p for p in INCLUDE_DIR.rglob("*.h") if p.is_file())
+
+
 def build_dir(sources: Sequence[Path], extra_cflags: Sequence[str]) -> Path:
-    """Cache directory of the build of ``sources`` with ``extra_cflags`` under this torch and
-    this Python."""
+    """Cache directory of the build of ``sources`` with ``extra_cflags`` (and the shared headers)
+    under this torch and this Python."""
     h = hashlib.sha256()
     for src in sources:
         h.update(Path(src).read_bytes())
+    for hdr in headers():  # a kernel may include any of them: each one's name and content
+        h.update(hdr.relative_to(INCLUDE_DIR).as_posix().encode() + b"\0")
+        h.update(hdr.read_bytes())
     h.update(torch.__version__.encode())
     h.update(sys.implementation.cache_tag.encode())  # a build imports only in its own Python
     h.update(" ".join(extra_cflags).encode())
@@ -111,7 +125,8 @@ def load_extension(name: str, sources: Sequence[Path], extra_cflags: Sequence[st
             d.mkdir(parents=True, exist_ok=True)
             _remove_stale_lock(d / "lock")
             mod = load(name=f"{name}_{d.name}", sources=[str(s) for s in sources],
-                       extra_cflags=list(extra_cflags), build_directory=str(d), verbose=False)
+                       extra_cflags=list(extra_cflags), extra_include_paths=[str(INCLUDE_DIR)],
+                       build_directory=str(d), verbose=False)
         _modules[name] = mod
         return mod
 

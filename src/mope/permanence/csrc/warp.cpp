@@ -23,10 +23,6 @@
 // on a busy 2-core machine can cost more than it saves.
 #include <torch/extension.h>
 
-#if defined(__AVX2__)
-#include <immintrin.h>
-#endif
-
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
@@ -34,7 +30,11 @@
 #include <limits>
 #include <vector>
 
+#include "mope/simd.h"
+
 namespace {
+
+using namespace mope::simd;
 
 inline bool finite(float v) { return std::fabs(v) <= std::numeric_limits<float>::max(); }
 
@@ -52,97 +52,65 @@ struct Consts {
   float sgx, sgy, c_rel, c_abs;   // scale_g, 1 - occlusion_rel, occlusion_abs (as float32)
 };
 
-// 8 pixels at a time in GCC/clang vector extensions (AVX2 where built with -mavx2, SSE pairs or
-// scalar code otherwise): GCC does not auto-vectorise the loop (indexed loads), and doing the
-// arithmetic and the three divisions in lanes is ~5x faster than scalar code. Lane ops are IEEE
-// float32 like torch's. Comparisons give lane masks (-1 / 0) and are false for NaN.
-constexpr int V = 8;
-typedef float vf __attribute__((vector_size(4 * V)));
-typedef int32_t vi __attribute__((vector_size(4 * V)));
-
-inline vf splat(float x) { return vf{} + x; }
-inline vf load(const float* p) { vf v; std::memcpy(&v, p, sizeof v); return v; }
-inline vf sel(vi m, vf a, vf b) { return m ? a : b; }
-inline vf clamp(vf x, float lo, float hi) {  // clamp_max(hi, clamp_min(lo, x)) for finite x
-  x = sel(x < lo, splat(lo), x);
-  return sel(x > hi, splat(hi), x);
-}
-inline vf gather(const float* base, vi idx) {
-#if defined(__AVX2__)
-  return (vf)_mm256_i32gather_ps(base, (__m256i)idx, 4);
-#else
-  vf v;
-  for (int l = 0; l < V; ++l) v[l] = base[idx[l]];
-  return v;
-#endif
-}
-// a * b + c rounded once. ATen's vectorised grid_sample (built with FMA contraction in its
-// AVX2/AVX512 kernels, which torch runs on CPUs that have FMA) rounds its unnormalisation and its
-// corner sum this way, so we do too, where built for FMA; elsewhere torch runs its non-FMA default
-// kernels and so do we.
-inline vf fmadd(vf a, vf b, vf c) {
-#if defined(__FMA__) && defined(__AVX__)
-  return (vf)_mm256_fmadd_ps((__m256)a, (__m256)b, (__m256)c);
-#else
-  return a * b + c;  // -ffp-contract=off: two roundings
-#endif
-}
-
-// round half to even (nearbyint in the default rounding mode) for 0 <= x < 2^22: adding 1.5 * 2^23
-// leaves no fraction bits, and the even constant keeps the tie parity (no -ffast-math here).
-inline vf round_half_even(vf x) { return (x + 12582912.0f) - 12582912.0f; }
+// 8 pixels at a time in the vector extensions of mope/simd.h (AVX2 where built with -mavx2, SSE
+// pairs or scalar code otherwise): GCC does not auto-vectorise the loop (indexed loads), and doing
+// the arithmetic and the three divisions in lanes is ~5x faster than scalar code. Its fmadd (one
+// rounding where built for FMA) is what ATen's vectorised grid_sample does: built with FMA
+// contraction in its AVX2/AVX512 kernels, which torch runs on CPUs that have FMA, it rounds its
+// unnormalisation and its corner sum that way; elsewhere torch runs its non-FMA default kernels,
+// and so do we.
 
 // Pixels [c, c + 8) of one row of the filter grid (cx*, Dc, out, vout hold >= 8 entries).
 template <bool OCCL>
 inline void warp_chunk(const Consts& k, const float* cx0, const float* cx1, const float* cx2,
                        const float r[3], const float ab[3], const float* Dc, const float* Lb,
                        const float* dcell, float* out, uint8_t* vout) {
-  const vf d = load(Dc);
-  const vf Gx = (load(cx0) + r[0]) * d + ab[0];
-  const vf Gy = (load(cx1) + r[1]) * d + ab[1];
-  const vf Z = (load(cx2) + r[2]) * d + ab[2];
-  const vf Zs = sel(Z < 1e-6f, splat(1e-6f), Z);  // clamp_min(1e-6); NaN stays NaN
-  const vf gx = Gx / Zs, gy = Gy / Zs;
+  const v8f d = vload(Dc);
+  const v8f Gx = (vload(cx0) + r[0]) * d + ab[0];
+  const v8f Gy = (vload(cx1) + r[1]) * d + ab[1];
+  const v8f Z = (vload(cx2) + r[2]) * d + ab[2];
+  const v8f Zs = vselect(Z < 1e-6f, vsplat(1e-6f), Z);  // clamp_min(1e-6); NaN stays NaN
+  const v8f gx = Gx / Zs, gy = Gy / Zs;
   // 1 - max(|gx|, |gy|) > 0, D > 0, Z > 0 (NaN fails, like torch's NaN-propagating min/max)
-  vi ok = (gx < 1.0f) & (gx > -1.0f) & (gy < 1.0f) & (gy > -1.0f) & (d > 0.0f) & (Z > 0.0f);
+  v8i ok = (gx < 1.0f) & (gx > -1.0f) & (gy < 1.0f) & (gy > -1.0f) & (d > 0.0f) & (Z > 0.0f);
   // nan_to_num(0, 0, 0): x - x is 0 exactly for finite x, NaN for NaN and +-inf
-  const vf qx = sel((gx - gx) == 0.0f, gx, splat(0.0f));
-  const vf qy = sel((gy - gy) == 0.0f, gy, splat(0.0f));
+  const v8f qx = vselect((gx - gx) == 0.0f, gx, vsplat(0.0f));
+  const v8f qy = vselect((gy - gy) == 0.0f, gy, vsplat(0.0f));
 
   // bilinear sample of L_prev, border padding (east/south corners past the edge count 0)
-  const vf ux = clamp(fmadd(qx + 1.0f, splat(k.fW), splat(-0.5f)), 0.0f, k.maxW);
-  const vf uy = clamp(fmadd(qy + 1.0f, splat(k.fH), splat(-0.5f)), 0.0f, k.maxH);
+  const v8f ux = vclamp(fmadd(qx + 1.0f, vsplat(k.fW), vsplat(-0.5f)), 0.0f, k.maxW);
+  const v8f uy = vclamp(fmadd(qy + 1.0f, vsplat(k.fH), vsplat(-0.5f)), 0.0f, k.maxH);
   // floor: truncation, as u >= 0
-  const vi ix = __builtin_convertvector(ux, vi), iy = __builtin_convertvector(uy, vi);
-  const vf we = ux - __builtin_convertvector(ix, vf), e = 1.0f - we;
-  const vf n = uy - __builtin_convertvector(iy, vf), s = 1.0f - n;
-  const vi east = (ix + 1) < k.W, south = (iy + 1) < k.H;
-  const vi i_nw = iy * k.W + ix;
-  const vi i_ne = i_nw + (east & 1), i_sw = i_nw + (south & k.W), i_se = i_ne + (south & k.W);
-  const vf zero = splat(0.0f);
-  const vf v_nw = gather(Lb, i_nw);
-  const vf v_ne = sel(east, gather(Lb, i_ne), zero);
-  const vf v_sw = sel(south, gather(Lb, i_sw), zero);
-  const vf v_se = sel(east & south, gather(Lb, i_se), zero);
-  const vf lw = fmadd(v_se, n * we, fmadd(v_sw, n * e, fmadd(v_ne, s * we, v_nw * (s * e))));
+  const v8i ix = __builtin_convertvector(ux, v8i), iy = __builtin_convertvector(uy, v8i);
+  const v8f we = ux - __builtin_convertvector(ix, v8f), e = 1.0f - we;
+  const v8f n = uy - __builtin_convertvector(iy, v8f), s = 1.0f - n;
+  const v8i east = (ix + 1) < k.W, south = (iy + 1) < k.H;
+  const v8i i_nw = iy * k.W + ix;
+  const v8i i_ne = i_nw + (east & 1), i_sw = i_nw + (south & k.W), i_se = i_ne + (south & k.W);
+  const v8f zero = vsplat(0.0f);
+  const v8f v_nw = vgather(Lb, i_nw);
+  const v8f v_ne = vselect(east, vgather(Lb, i_ne), zero);
+  const v8f v_sw = vselect(south, vgather(Lb, i_sw), zero);
+  const v8f v_se = vselect(east & south, vgather(Lb, i_se), zero);
+  const v8f lw = fmadd(v_se, n * we, fmadd(v_sw, n * e, fmadd(v_ne, s * we, v_nw * (s * e))));
 
   if constexpr (OCCL) {
     // nearest cell (round half to even, border) of the (h-1, w-1) image of 2x2 cells, which holds
     // d_prev = 1 / (max inverse depth of the cell) (all holes: +inf, never an occluder)
-    const vf px = round_half_even(
-        clamp(fmadd(qx * k.sgx + 1.0f, splat(k.cW), splat(-0.5f)), 0.0f, k.cmaxW));
-    const vf py = round_half_even(
-        clamp(fmadd(qy * k.sgy + 1.0f, splat(k.cH), splat(-0.5f)), 0.0f, k.cmaxH));
-    const vi q = __builtin_convertvector(py, vi) * (k.w - 1) + __builtin_convertvector(px, vi);
-    const vf d_prev = gather(dcell, q);
+    const v8f px = round_half_even(
+        vclamp(fmadd(qx * k.sgx + 1.0f, vsplat(k.cW), vsplat(-0.5f)), 0.0f, k.cmaxW));
+    const v8f py = round_half_even(
+        vclamp(fmadd(qy * k.sgy + 1.0f, vsplat(k.cH), vsplat(-0.5f)), 0.0f, k.cmaxH));
+    const v8i q = __builtin_convertvector(py, v8i) * (k.w - 1) + __builtin_convertvector(px, v8i);
+    const v8f d_prev = vgather(dcell, q);
     // not occluded: d_prev - min(Z (1 - rel), Z - abs) + 1e-12 > 0 (Z is finite where ok holds)
-    const vf t1 = Z * k.c_rel, t2 = Z - k.c_abs;
-    const vf thr = sel(t1 < t2, t1, t2);
+    const v8f t1 = Z * k.c_rel, t2 = Z - k.c_abs;
+    const v8f thr = vselect(t1 < t2, t1, t2);
     ok &= ((d_prev - thr) + 1e-12f) > 0.0f;
   }
-  const vf res = lw * sel(ok, splat(1.0f), zero);
+  const v8f res = lw * vselect(ok, vsplat(1.0f), zero);
   std::memcpy(out, &res, sizeof res);
-  for (int l = 0; l < V; ++l) vout[l] = ok[l] != 0;
+  for (int l = 0; l < LANES; ++l) vout[l] = ok[l] != 0;
 }
 
 // One row of the filter grid; the last partial chunk goes through padded copies (padding lanes
@@ -155,12 +123,12 @@ void warp_row(const Consts& k, const float* colterm, int64_t wpad, const float r
   const float* cx1 = colterm + wpad;
   const float* cx2 = colterm + 2 * wpad;
   int32_t c = 0;
-  for (; c + V <= k.w; c += V)
+  for (; c + LANES <= k.w; c += LANES)
     warp_chunk<OCCL>(k, cx0 + c, cx1 + c, cx2 + c, r, ab, Drow + c, Lb, dcell, out + c, vout + c);
   if (c < k.w) {
     const int32_t m = k.w - c;
-    float dbuf[V] = {}, obuf[V];
-    uint8_t vbuf[V];
+    float dbuf[LANES] = {}, obuf[LANES];
+    uint8_t vbuf[LANES];
     std::memcpy(dbuf, Drow + c, sizeof(float) * m);
     warp_chunk<OCCL>(k, cx0 + c, cx1 + c, cx2 + c, r, ab, dbuf, Lb, dcell, obuf, vbuf);
     std::memcpy(out + c, obuf, sizeof(float) * m);
@@ -229,7 +197,7 @@ std::vector<at::Tensor> warp(const at::Tensor& L, const at::Tensor& D, const at:
 
   {
     pybind11::gil_scoped_release no_gil;
-    const int64_t wpad = (w + V - 1) / V * V;  // colterm rows padded to whole chunks
+    const int64_t wpad = (w + LANES - 1) / LANES * LANES;  // colterm rows padded to whole chunks
     std::vector<float> colterm(3 * wpad, 0.0f), inv(occl ? h * w : 0);
     std::vector<float> dcell(occl ? (h - 1) * (w - 1) : 0);
     for (int64_t b = 0; b < B; ++b) {
