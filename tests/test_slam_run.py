@@ -498,6 +498,7 @@ def test_metrics_are_scored_frame_by_frame_at_the_estimated_poses(dynamic_seq, t
 
     from mope.data.sequence import open_sequence
     from mope.slam.outputs import compute_metrics
+    from mope.slam.result import RunResult
 
     seq = open_sequence(dynamic_seq)
     n = len(seq)
@@ -516,23 +517,22 @@ def test_metrics_are_scored_frame_by_frame_at_the_estimated_poses(dynamic_seq, t
         est[i] = T
     by_pose = {est[i].tobytes(): r for i, r in enumerate(renders)}
 
-    class Keyframes(list):  # the store: len() and .keyframes
-        keyframes = property(lambda self: list(self))
-
-    class FakeSystem:
-        map = [None] * 5
-        lost_frames = 0
-        mapper = SimpleNamespace(stats={})
-        keyframes = Keyframes([SimpleNamespace(index=4)])
+    class FakeMap:  # the final map: its size and renders looked up by pose
+        def __len__(self):
+            return 5
 
         def render(self, pose):
             return SimpleNamespace(color=torch.from_numpy(by_pose[np.asarray(pose).tobytes()]))
 
     gt = {i: f.pose_c2w for i, f in enumerate(frames)}
     ts = {i: f.timestamp for i, f in enumerate(frames)}
+    result = RunResult(preset="mope", estimated=est, timestamps=ts, ground_truth=gt,
+                       final_map=FakeMap(), keyframe_positions=(4,), lost_frames=0,
+                       mapping_stats={}, stage_ms={}, cpu_ms=0.0, device=torch.device("cpu"))
     (tmp_path / "images").mkdir()
     cfg = apply_overrides(SlamConfig(), {"eval_every": 3})
-    m = compute_metrics(FakeSystem(), seq, est, ts, gt, tmp_path, cfg, [0, n - 1])
+    m = compute_metrics(result, seq, tmp_path, cfg, [0, n - 1])
+    assert (m["num_gaussians"], m["frames"], m["keyframes"]) == (5, n, 1)
     pos = sorted({0, 3, 6, 4, n - 1})  # every 3rd, the keyframe, the sampled frames
     assert m["render_frames"] == len(pos)
 
@@ -577,3 +577,41 @@ def test_metrics_are_scored_frame_by_frame_at_the_estimated_poses(dynamic_seq, t
         assert np.array_equal(iio.imread(panels / f"input_{i:05d}.png"), u8(frames[i].rgb))
     assert sorted(p.name for p in (tmp_path / "images" / "panels").iterdir()) == sorted(
         f"{k}_{i:05d}.png" for k in ("input", "render") for i in (0, n - 1))
+
+
+def test_run_result_is_a_fixed_record_of_the_system(static_seq):
+    """RunResult.from_system copies what evaluation reads when the loop ends (later changes to
+    the system do not reach it) and its map renders exactly as the system's own render."""
+    from mope.slam.api import open_for_slam
+    from mope.slam.result import RunResult
+    from mope.slam.system import System
+
+    cfg = apply_overrides(SlamConfig(), FAST)
+    seq = open_for_slam(static_seq, cfg)
+    system = System(cfg, seq.intrinsics)
+    est, ts, gt = {}, {}, {}
+    for i in range(3):
+        res = system.process(seq[i])
+        est[i], ts[i], gt[i] = res.pose_c2w, seq[i].timestamp, seq[i].pose_c2w
+    result = RunResult.from_system(system, est, ts, gt, finish_ms=1.5, wall_s=2.0)
+    assert len(system.map) > 0 and result.num_gaussians == len(system.map)
+    assert result.keyframe_positions == tuple(k.index for k in system.keyframes.keyframes)
+    assert result.keyframes == len(system.keyframes) >= 1
+    assert (result.frames, result.lost_frames, result.preset) == (3, system.lost_frames, "mope")
+    assert dict(result.stage_ms) == system.totals and result.cpu_ms == system.cpu_ms > 0
+    assert dict(result.mapping_stats) == system.mapper.stats
+    assert result.person_prior == "off" and result.depth_alignment is None
+    for i in range(3):
+        a = result.final_map.render(est[i])
+        b = system.render(est[i])
+        assert torch.equal(a.color, b.color) and torch.equal(a.depth, b.depth)
+        assert float(a.alpha.mean()) > 0.5  # the map covers the view
+    # the record does not follow the system
+    totals, stats = dict(system.totals), dict(system.mapper.stats)
+    system.totals["total"] += 1e6
+    system.mapper.stats["inserted"] += 1
+    est[3] = est[0]
+    assert dict(result.stage_ms) == totals and dict(result.mapping_stats) == stats
+    assert result.frames == 3
+    with pytest.raises(TypeError):
+        result.stage_ms["total"] = 0.0  # read-only

@@ -18,6 +18,7 @@ import numpy as np
 from mope.slam.config import SlamConfig, config_record
 from mope.slam.outputs import (MONOCULAR_MESSAGE, TrajectoryWriter, compute_metrics,
                                timing_summary, write_json, write_overlays)
+from mope.slam.result import RunResult
 
 
 def open_for_slam(data: Path, cfg: SlamConfig, intrinsics=None, fps: float | None = None):
@@ -235,15 +236,16 @@ def run_slam(data: Path, out: Path, cfg: SlamConfig, progress: bool = True,
         if bar is not None:
             bar.close()
         wall = wall_before + time.perf_counter() - t_start
-        timing = timing_summary(system, len(est), finish_ms, wall)
+        # evaluation reads this record of the ended run, not the live system
+        result = RunResult.from_system(system, est, ts, gt, finish_ms=finish_ms, wall_s=wall)
+        timing = timing_summary(result)
         timing["completed"] = completed
         write_json(out / "timing.json", timing)
         try:
-            _write_ply(system.map, out / "map.ply")
-            metrics = compute_metrics(system, seq, est, ts, gt, out, cfg, sample,
-                                      progress=progress)
+            _write_ply(result.final_map.gaussians, out / "map.ply")
+            metrics = compute_metrics(result, seq, out, cfg, sample, progress=progress)
         except Exception as e:  # keep what we have; the original error (if any) propagates
-            metrics = {"error": f"{type(e).__name__}: {e}", "num_gaussians": len(system.map)}
+            metrics = {"error": f"{type(e).__name__}: {e}", "num_gaussians": result.num_gaussians}
             if completed:
                 write_json(out / "metrics.json", {**metrics, "completed": False})
                 record.update(state="failed", error=metrics["error"], finished_utc=_now())
@@ -252,12 +254,12 @@ def run_slam(data: Path, out: Path, cfg: SlamConfig, progress: bool = True,
         k = seq.intrinsics
         metrics["intrinsics"] = {"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy,
                                  "width": k.width, "height": k.height}
-        metrics["person_prior"] = (cfg.semantic.kind if system.semantic is not None else "off")
+        metrics["person_prior"] = result.person_prior
         if prior_off is not None:
             metrics["person_prior_off"] = prior_off
         write_json(out / "metrics.json", metrics)
         record.update(state=state, frames=len(est), frames_in_sequence=n,
-                      lost_frames=system.lost_frames, finished_utc=_now())
+                      lost_frames=result.lost_frames, finished_utc=_now())
         if completed:
             checkpoint.remove(out)
     if stop.signum is not None:

@@ -90,19 +90,22 @@ def write_json(path: Path, data: dict) -> None:
     os.replace(tmp, path)
 
 
-def timing_summary(system, frames: int, finish_ms: float | None, wall_s: float) -> dict:
+def timing_summary(result) -> dict:
+    """timing.json content from a run's ``RunResult`` (peak memory: this process, now)."""
+    frames = result.frames
     n = max(frames, 1)
-    ms = {k: v / n for k, v in system.totals.items()}
+    ms = {k: v / n for k, v in result.stage_ms.items()}
     # cpu_ms_per_frame: CPU time of all the process's threads (the prior's worker included)
     # inside process(), per frame: the work done. Against the wall-clock total it shows whether
     # the cores were saturated (then added work costs wall time one for one) or left idle.
-    out = {"ms_per_frame": ms, "cpu_ms_per_frame": system.cpu_ms / n,
-           "peak_rss_mb": peak_rss_mb(), "num_gaussians": len(system.map),
-           "frames": frames, "keyframes": len(system.keyframes), "lost_frames": system.lost_frames,
+    wall_s = result.wall_s
+    out = {"ms_per_frame": ms, "cpu_ms_per_frame": result.cpu_ms / n,
+           "peak_rss_mb": peak_rss_mb(), "num_gaussians": result.num_gaussians,
+           "frames": frames, "keyframes": result.keyframes, "lost_frames": result.lost_frames,
            "filter_share": ms["filter"] / ms["total"] if ms["total"] > 0 else None,
            "fps": frames / wall_s if wall_s > 0 else None, "wall_s": wall_s,
-           "finish_ms": finish_ms, "device": str(system.device)}
-    if system.device.type == "cuda":
+           "finish_ms": result.finish_ms, "device": str(result.device)}
+    if result.device.type == "cuda":
         out["peak_gpu_mb"] = torch.cuda.max_memory_allocated() / 2**20
     return out
 
@@ -213,19 +216,20 @@ def _titled_pair(path: Path, image_u8: np.ndarray, render_u8: np.ndarray, index:
 # ------------------------------------------------------------------ metrics
 
 
-def compute_metrics(system, seq, est: dict[int, np.ndarray], timestamps: dict[int, float],
-                    gt: dict[int, np.ndarray], out: Path, cfg, sample_frames: list[int],
+def compute_metrics(result, seq, out: Path, cfg, sample_frames: list[int],
                     progress: bool = False) -> dict:
-    """metrics.json content. ``est``/``gt``/``timestamps`` are keyed by sequence position.
-    ``progress``: a bar on stderr over the evaluated frames (both passes)."""
+    """metrics.json content of a finished (or stopped) run, from its ``RunResult``
+    (mope.slam.result) and the sequence it ran on. ``cfg``: the run's config (ATE alignment,
+    ``eval_every``). ``progress``: a bar on stderr over the evaluated frames (both passes)."""
     from tqdm import tqdm
 
     from mope import eval as ev
     from mope.eval.plot import plot_trajectory_views
 
-    m: dict = {"num_gaussians": len(system.map), "frames": len(est),
-               "keyframes": len(system.keyframes), "lost_frames": system.lost_frames,
-               "method": cfg.preset, "mapping_stats": dict(system.mapper.stats)}
+    est, timestamps, gt = result.estimated, result.timestamps, result.ground_truth
+    m: dict = {"num_gaussians": result.num_gaussians, "frames": result.frames,
+               "keyframes": result.keyframes, "lost_frames": result.lost_frames,
+               "method": result.preset, "mapping_stats": dict(result.mapping_stats)}
     depth_is_metric = cfg.depth_source == "sensor" and cfg.depth_prior is None and \
         cfg.depth_model is None
     align = "se3" if depth_is_metric else "sim3"
@@ -268,12 +272,12 @@ def compute_metrics(system, seq, est: dict[int, np.ndarray], timestamps: dict[in
                               out / "images" / "trajectory.png", up="-y",
                               title=f"{cfg.preset}: estimated trajectory ({m['ate_error']})")
 
-    if getattr(system, "depth_source", None) is not None:
-        m["depth_alignment"] = system.depth_source.summary()
+    if result.depth_alignment is not None:
+        m["depth_alignment"] = result.depth_alignment
     # rendering metrics at every eval_every-th frame and the keyframes, at the estimated poses;
     # one frame at a time (two passes when the ghost metric needs the covered surface first), so
     # the memory of evaluation does not grow with the sequence
-    kf_idx = {k.index for k in system.keyframes.keyframes}
+    kf_idx = set(result.keyframe_positions)
     positions = sorted(set(range(0, len(est), max(cfg.eval_every, 1))) | (kf_idx & set(est))
                        | (set(sample_frames) & set(est)))
     bar = tqdm(total=2 * len(positions), desc=f"mope run ({cfg.preset}): evaluation",
@@ -288,7 +292,7 @@ def compute_metrics(system, seq, est: dict[int, np.ndarray], timestamps: dict[in
     lpips_reason = None
     for i in positions:
         fr = seq[i]
-        r = system.render(est[i]).color.clamp(0, 1).cpu().numpy()
+        r = result.final_map.render(est[i]).color.clamp(0, 1).cpu().numpy()
         psnrs.append(ev.psnr(r, fr.rgb))
         ssims.append(ev.ssim(r, fr.rgb))
         if lpips_reason is None:
