@@ -76,11 +76,11 @@ def main() -> int:
                "depth": float((cpu.depth - gpu.depth.cpu()).abs().max()),
                "radii_mismatch": int((cpu.radii != gpu.radii.cpu()).sum()),
                "visible_mismatch": int((cpu.visible != gpu.visible.cpu()).sum()),
-               "pixel_count_mismatch": int((cpu.pixel_count != gpu.pixel_count.cpu()).sum())}
+               "covered_mismatch": int(((cpu.alpha > 0) != (gpu.alpha.cpu() > 0)).sum())}
         n = max(1, params[0].shape[0])
         ok = (rec["color"] <= 1e-4 and rec["alpha"] <= 1e-4 and rec["depth"] <= 1e-4 * zmax
-              and max(rec["radii_mismatch"], rec["visible_mismatch"],
-                      rec["pixel_count_mismatch"]) <= 0.01 * n)
+              and max(rec["radii_mismatch"], rec["visible_mismatch"]) <= 0.01 * n
+              and rec["covered_mismatch"] <= 0.01 * w * h)
         for name, a, b in zip(NAMES, gc, gg):
             if a is None:
                 continue

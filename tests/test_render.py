@@ -89,18 +89,18 @@ def test_cpu_matches_reference(kind, size):
     cpu, gcpu = _render("cpu", params, K, w, h)
     assert isinstance(cpu, RenderOutput) and cpu.backend == "cpu" and ref.backend == "reference"
     assert cpu.color.shape == (h, w, 3) and cpu.depth.shape == (h, w) and cpu.alpha.shape == (h, w)
-    assert cpu.radii.dtype == torch.int32 and cpu.pixel_count.dtype == torch.int32
+    assert cpu.radii.dtype == torch.int32
     torch.testing.assert_close(cpu.color.double(), ref.color, atol=1e-4, rtol=0)
     torch.testing.assert_close(cpu.alpha.double(), ref.alpha, atol=1e-4, rtol=0)
     zmax = float(params[0][:, 2].abs().max()) + 1 if params[0].numel() else 1.0
     torch.testing.assert_close(cpu.depth.double(), ref.depth, atol=1e-4 * zmax, rtol=0)
     assert torch.equal(cpu.radii, ref32.radii)
     assert torch.equal(cpu.visible, ref32.visible)
-    assert torch.equal(cpu.pixel_count, ref32.pixel_count)
+    assert torch.equal(cpu.alpha > 0, ref32.alpha > 0)  # the same pixels covered, exactly
     if kind == "empty":
         torch.testing.assert_close(cpu.color, torch.tensor(BG).expand(h, w, 3), atol=0, rtol=0)
         return
-    assert ref.pixel_count.sum() > 0  # the scene really renders something
+    assert (ref.alpha > 0).any()  # the scene really renders something
     for name, a, b in zip(NAMES, gcpu, gref):
         assert a is not None and b is not None, name
         scale = float(b.abs().max())
@@ -147,7 +147,7 @@ def test_single_gaussian_analytic():
         torch.testing.assert_close(out.alpha, a, atol=1e-5, rtol=0)
         torch.testing.assert_close(out.color, bg + a[..., None] * (col[0] - bg), atol=1e-5, rtol=0)
         torch.testing.assert_close(out.depth, torch.where(a > 0, z, 0.0).float(), atol=1e-5, rtol=0)
-        assert int(out.pixel_count[0]) == int((a > 0).sum())
+        assert torch.equal(out.alpha > 0, a > 0)  # composited exactly where a >= 1/255
         # opacity-aware extent: ceil(sqrt(2 ln(255 op)) * sqrt(var))
         assert int(out.radii[0]) == math.ceil(math.sqrt(2 * math.log(255 * op)) * math.sqrt(var))
 
@@ -316,9 +316,19 @@ def test_cpu_backend_is_deterministic_across_thread_counts():
     finally:
         torch.set_num_threads(old)
     (o1, g1), (o2, g2) = results
-    assert int(o1.pixel_count.sum()) > 100_000  # big enough for the parallel path
-    for a, b in zip((o1.color, o1.depth, o1.alpha, o1.pixel_count, *g1),
-                    (o2.color, o2.depth, o2.alpha, o2.pixel_count, *g2)):
+    # big enough for the parallel tile loops: the kernel uses threads from 4096 (tile, Gaussian)
+    # pairs (counted here from the reference projection's extents, gsplat's tile rectangles)
+    from mope.render.reference import project_gaussians
+
+    with torch.no_grad():
+        mean2d, _, _, ext, _ = project_gaussians(means, params[1], params[2],
+                                                 torch.sigmoid(params[3]), params[5], K, w, h,
+                                                 0.01, 1e10)
+    lo = ((mean2d - ext) / 16).floor().clamp(min=0)
+    hi = torch.minimum(((mean2d + ext) / 16).ceil(), torch.tensor([(w + 15) // 16, (h + 15) // 16]))
+    pairs = int(((hi - lo).clamp(min=0).prod(-1) * (ext.max(-1).values > 0)).sum())
+    assert pairs > 2 * 4096, pairs
+    for a, b in zip((o1.color, o1.depth, o1.alpha, *g1), (o2.color, o2.depth, o2.alpha, *g2)):
         assert torch.equal(a, b)
 
 

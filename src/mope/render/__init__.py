@@ -30,15 +30,13 @@ DEPTH_ALPHA_EPS = 1e-6
 @dataclass
 class RenderOutput:
     """color (H,W,3), depth (H,W) expected z-depth, alpha (H,W), radii (N,) int32 screen radius in
-    pixels (0 = culled), visible (N,) bool, pixel_count (N,) int32 pixels the Gaussian was
-    composited into, backend: the backend that ran."""
+    pixels (0 = culled), visible (N,) bool, backend: the backend that ran."""
 
     color: Tensor
     depth: Tensor
     alpha: Tensor
     radii: Tensor
     visible: Tensor
-    pixel_count: Tensor
     backend: str
 
 
@@ -149,11 +147,11 @@ def rasterize(means: Tensor, quats: Tensor, log_scales: Tensor, opacity_logits: 
         from mope.render._cuda import rasterize_cuda as fn
     else:
         from mope.render.reference import rasterize_reference as fn
-    color, depth_num, alpha, radii, pixel_count = fn(
+    color, depth_num, alpha, radii = fn(
         means, quats, log_scales, opacity_logits, colors, viewmat, K, width, height, background,
         near_plane, far_plane)
     has = alpha > DEPTH_ALPHA_EPS
     depth = torch.where(has, depth_num / torch.where(has, alpha, torch.ones_like(alpha)),
                         torch.zeros_like(alpha))
     return RenderOutput(color=color, depth=depth, alpha=alpha, radii=radii, visible=radii > 0,
-                        pixel_count=pixel_count, backend=name)
+                        backend=name)

@@ -56,16 +56,15 @@ class _Rasterize(torch.autograd.Function):
         args = [t.detach().contiguous() for t in (means, quats, log_scales, opacity_logits, colors,
                                                   viewmat, K)]
         bg = background.detach().contiguous()
-        (color, depth_num, alpha, radii, pixel_count, gdata, offsets, ids, last,
-         T_final) = ext.forward(*args, width, height, bg, near_plane, far_plane, EPS2D)
+        color, depth_num, alpha, radii, gdata, offsets, ids, last, T_final = ext.forward(*args, width, height, bg, near_plane, far_plane, EPS2D)
         ctx.save_for_backward(*args[:4], args[5], args[6], bg, gdata, radii, offsets, ids, last,
                               T_final)
         ctx.cfg = (width, height, near_plane, far_plane)
-        ctx.mark_non_differentiable(radii, pixel_count)
-        return color, depth_num, alpha, radii, pixel_count
+        ctx.mark_non_differentiable(radii)
+        return color, depth_num, alpha, radii
 
     @staticmethod
-    def backward(ctx, g_color, g_depth_num, g_alpha, _g_radii, _g_count):
+    def backward(ctx, g_color, g_depth_num, g_alpha, _g_radii):
         (means, quats, log_scales, opacity_logits, viewmat, K, bg, gdata, radii, offsets, ids,
          last, T_final) = ctx.saved_tensors
         width, height, near_plane, far_plane = ctx.cfg
@@ -88,7 +87,7 @@ class _Rasterize(torch.autograd.Function):
 def rasterize_cpu(means: Tensor, quats: Tensor, log_scales: Tensor, opacity_logits: Tensor,
                   colors: Tensor, viewmat: Tensor, K: Tensor, width: int, height: int,
                   background: Tensor, near_plane: float, far_plane: float):
-    """Returns (color (H,W,3), depth numerator sum w z (H,W), alpha (H,W), radii (N,), pixel_count (N,))."""
+    """Returns (color (H,W,3), depth numerator sum w z (H,W), alpha (H,W), radii (N,))."""
     return _Rasterize.apply(means, quats, log_scales, opacity_logits, colors, viewmat, K,
                             background, int(width), int(height), float(near_plane),
                             float(far_plane))

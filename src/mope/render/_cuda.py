@@ -2,8 +2,7 @@
 
 gsplat takes exp'd scales, sigmoid'ed opacities, batched viewmats (C,4,4) and Ks (C,3,3); mope
 takes log-scales and logits. Rendered in "RGB+D" mode (the depth channel is sum w z; mope divides
-by alpha itself so that all backends use the same threshold). ``pixel_count`` comes from gsplat's
-``rasterize_to_indices_in_range`` (the same skip/stop rules, one pass from the front).
+by alpha itself so that all backends use the same threshold).
 
 Not run in this repository's CI (no GPU there); ``scripts/gpu_parity.py`` checks it against cpu.
 """
@@ -27,11 +26,9 @@ def gsplat_available() -> bool:
 def rasterize_cuda(means: Tensor, quats: Tensor, log_scales: Tensor, opacity_logits: Tensor,
                    colors: Tensor, viewmat: Tensor, K: Tensor, width: int, height: int,
                    background: Tensor, near_plane: float, far_plane: float):
-    """Returns (color (H,W,3), depth numerator sum w z (H,W), alpha (H,W), radii (N,), pixel_count (N,))."""
+    """Returns (color (H,W,3), depth numerator sum w z (H,W), alpha (H,W), radii (N,))."""
     from gsplat import rasterization
-    from gsplat.cuda._wrapper import rasterize_to_indices_in_range
 
-    N = means.shape[0]
     opac = torch.sigmoid(opacity_logits)
     render, alphas, meta = rasterization(
         means, quats, torch.exp(log_scales), opac, colors, viewmat[None], K[None], width, height,
@@ -42,11 +39,4 @@ def rasterize_cuda(means: Tensor, quats: Tensor, log_scales: Tensor, opacity_log
     radii = meta["radii"][0]
     if radii.dim() == 2:  # gsplat >= 1.5: per-axis extents
         radii = radii.max(-1).values
-    radii = radii.to(torch.int32)
-    with torch.no_grad():
-        gs_ids, _pix, _img = rasterize_to_indices_in_range(
-            0, 2**31 - 1, torch.ones_like(alpha)[None], meta["means2d"].detach(),
-            meta["conics"].detach(), meta["opacities"].detach(), width, height, meta["tile_size"],
-            meta["isect_offsets"], meta["flatten_ids"])
-        pixel_count = torch.bincount(gs_ids.long(), minlength=N).to(torch.int32)
-    return color, depth_num, alpha, radii, pixel_count
+    return color, depth_num, alpha, radii.to(torch.int32)

@@ -62,7 +62,7 @@ def project_gaussians(means: Tensor, quats: Tensor, log_scales: Tensor, opacity:
 def rasterize_reference(means: Tensor, quats: Tensor, log_scales: Tensor, opacity_logits: Tensor,
                         colors: Tensor, viewmat: Tensor, K: Tensor, width: int, height: int,
                         background: Tensor, near_plane: float, far_plane: float):
-    """Returns (color (H,W,3), depth numerator sum w z (H,W), alpha (H,W), radii (N,), pixel_count (N,))."""
+    """Returns (color (H,W,3), depth numerator sum w z (H,W), alpha (H,W), radii (N,))."""
     H, W, N = height, width, means.shape[0]
     opac = torch.sigmoid(opacity_logits)
     mean2d, conic, z, ext, _ = project_gaussians(means, quats, log_scales, opac, viewmat, K, W, H,
@@ -94,7 +94,4 @@ def rasterize_reference(means: Tensor, quats: Tensor, log_scales: Tensor, opacit
     T_final = trans[:, -1] if N > 0 else torch.ones(H * W, dtype=means.dtype, device=means.device)
     color = w @ colors[order] + T_final[:, None] * background
     depth_num = w @ z[order]
-    pixel_count = torch.zeros(N, dtype=torch.int32, device=means.device)
-    pixel_count[order] = (ok[:, order] & included).sum(0).to(torch.int32)
-    return (color.reshape(H, W, 3), depth_num.reshape(H, W), (1 - T_final).reshape(H, W), radius,
-            pixel_count)
+    return color.reshape(H, W, 3), depth_num.reshape(H, W), (1 - T_final).reshape(H, W), radius

@@ -15,7 +15,7 @@
 //     Gaussian afterwards, so there are no data races and results are deterministic.
 //
 // Stages. forward: project_gaussian (per Gaussian) -> bin_by_tile (depth sort, tile lists) ->
-// composite_tile (per tile) -> count_pixels. backward: tile_pair_gradients (per tile, back to
+// composite_tile (per tile). backward: tile_pair_gradients (per tile, back to
 // front) -> reduce_pairs -> projection_backward (per Gaussian, the chain rule through
 // project_gaussian in double) -> pose_gradient.
 #include <torch/extension.h>
@@ -342,16 +342,14 @@ struct CompositeTile {
   }
 
   // Composite the k-th Gaussian of the tile's list (projected data gd) into the pixels of its
-  // box; returns the number of pixels it was composited into. A pixel stops (before this
-  // Gaussian) where its transmittance would fall to T_MIN.
-  int add(const TileRect& t, const float* gd, int64_t k, int64_t& n_evals) {
+  // box. A pixel stops (before this Gaussian) where its transmittance would fall to T_MIN.
+  void add(const TileRect& t, const float* gd, int64_t k, int64_t& n_evals) {
     const float mx = gd[0], my = gd[1], ca = gd[2], cb = gd[3], cc = gd[4], op = gd[5];
     const float cr = gd[6], cg = gd[7], cbl = gd[8], z = gd[9], hx = gd[10], hy = gd[11];
     const Box box = box_in_tile(t, mx, my, hx, hy);
-    if (box.empty()) return 0;
+    if (box.empty()) return;
     const v8f lane = lane_centres();
     const v8i kk = vsplati(static_cast<int32_t>(k + 1));
-    v8i npix = vsplati(0);
     // a chunk none of whose lanes reaches sigma <= ln(255 op) cannot reach alpha >= 1/255:
     // skipped before the exp (small margin: the exact per-lane test follows)
     const float lvl = gd[12] * 1.0001f + 1e-6f;
@@ -390,10 +388,8 @@ struct CompositeTile {
         vstore(D + p, fmadd(w, vsplat(z), vload(D + p)));
         vstore(T + p, ok ? nT : Tp);
         vstorei(lst + p, ok ? kk : vloadi(lst + p));
-        npix -= ok;
       }
     }
-    return hsumi(npix);
   }
 
   // the tile's pixels inside the image, background behind the remaining transmittance
@@ -414,12 +410,10 @@ struct CompositeTile {
 };
 
 // Forward stage 3: front-to-back compositing of one tile's list (ids[off, off + cnt)) into its
-// pixels; pic[off + k] = pixels the k-th Gaussian was composited into. Returns the chunk
-// evaluations (profiling).
+// pixels. Returns the chunk evaluations (profiling).
 int64_t composite_tile(const Camera& cam, int64_t tile, const float* pg, const int64_t* poff,
-                       const int* pids, const float bg[3], const ImageOut& img, int* pic) {
+                       const int* pids, const float bg[3], const ImageOut& img) {
   const int64_t off = poff[tile], cnt = poff[tile + 1] - poff[tile];
-  std::memset(pic + off, 0, static_cast<size_t>(cnt) * sizeof(int));
   const TileRect t = tile_rect(cam, tile);
   CompositeTile s;
   s.init(t);
@@ -428,7 +422,7 @@ int64_t composite_tile(const Camera& cam, int64_t tile, const float* pg, const i
     // the Gaussians of a tile are scattered in memory: fetch a few ahead (the loads were the
     // single hottest instruction without this)
     if (k + PREFETCH < cnt) __builtin_prefetch(pg + static_cast<int64_t>(pids[off + k + PREFETCH]) * GD);
-    pic[off + k] = s.add(t, pg + static_cast<int64_t>(pids[off + k]) * GD, k, n_evals);
+    s.add(t, pg + static_cast<int64_t>(pids[off + k]) * GD, k, n_evals);
   }
   s.write(t, cam.W, bg, img);
   return n_evals;
@@ -801,25 +795,15 @@ std::vector<at::Tensor> forward(const at::Tensor& means, const at::Tensor& quats
   at::Tensor alpha = at::empty({H, W}, fopt);
   at::Tensor T_final = at::empty({H, W}, fopt);
   at::Tensor last = at::empty({H, W}, iopt);
-  at::Tensor isect_count = at::empty({n_isect}, iopt);
   const ImageOut img{color.data_ptr<float>(), depth_num.data_ptr<float>(),
                      alpha.data_ptr<float>(), T_final.data_ptr<float>(), last.data_ptr<int>()};
-  int* pic = isect_count.data_ptr<int>();
   std::atomic<int64_t> g_evals{0};
   each_dynamic(ntiles, work_threads(n_isect, 4096), [&](int64_t tile) {
-    g_evals += composite_tile(cam, tile, pg, poff, pids, bg, img, pic);
+    g_evals += composite_tile(cam, tile, pg, poff, pids, bg, img);
   });
   timer.lap("fwd composite");
   if (timer.on) std::fprintf(stderr, "[mope raster] chunk evals %lld\n", (long long)g_evals.load());
-
-  // 4. pixel counts per Gaussian (reduce the per-pair counts)
-  at::Tensor pixel_count = at::empty({N}, iopt);
-  int* ppc = pixel_count.data_ptr<int>();
-  std::memset(ppc, 0, static_cast<size_t>(N) * sizeof(int));
-  for (int64_t i = 0; i < n_isect; ++i) ppc[pids[i]] += pic[i];
-  timer.lap("fwd pixel counts");
-  return {color, depth_num, alpha, radii, pixel_count, gdata, bins.offsets, bins.ids, last,
-          T_final};
+  return {color, depth_num, alpha, radii, gdata, bins.offsets, bins.ids, last, T_final};
 }
 
 // ---------------------------------------------------------------------------------------------
