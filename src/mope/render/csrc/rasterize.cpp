@@ -15,9 +15,10 @@
 //     Gaussian afterwards, so there are no data races and results are deterministic.
 //
 // Stages. forward: project_gaussian (per Gaussian) -> bin_by_tile (depth sort, tile lists) ->
-// composite_tile (per tile). backward: tile_pair_gradients (per tile, back to
-// front) -> reduce_pairs -> projection_backward (per Gaussian, the chain rule through
-// project_gaussian in double) -> pose_gradient.
+// composite_tile (per tile). backward: tile_pair_gradients (per tile, back to front) ->
+// reduce_pairs -> projection_backward (per Gaussian, the chain rule through project_one in
+// double) -> pose_gradient. Each keeps the floating-point operation order of the single
+// functions it was split from (no output changed by a bit), so keep it when editing.
 #include <torch/extension.h>
 
 #include <algorithm>
