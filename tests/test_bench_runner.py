@@ -154,7 +154,9 @@ def test_ray_backend_local_cluster(data, tmp_path):
 
 
 class SlowRunFn:
-    """Records each run it starts, sleeps, then succeeds (no real work)."""
+    """Records each run it starts, sleeps, then succeeds (no real work). The sleep is the
+    window in which the test's Ctrl-C must land: long enough for a loaded machine to schedule
+    the interrupting thread."""
 
     def __init__(self, log: Path):
         self.log = log
@@ -164,7 +166,7 @@ class SlowRunFn:
 
         with open(self.log, "a") as f:
             f.write(spec.label + "\n")
-        time.sleep(1.0)
+        time.sleep(5.0)
         return {}
 
 
