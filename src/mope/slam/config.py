@@ -158,13 +158,15 @@ class KeyframeConfig:
     """Bounded set of keyframes kept for cleanup evidence (memory bounded)."""
     defer_suspect: bool = True
     """A suspect frame (tracking.max_residual_ratio) is no keyframe, up to max_interval in a row."""
+    storage: Literal["float32", "compact"] = "float32"
+    """Keyframe images in memory: float32, or compact (rgb uint8, depth, p, beta float16)."""
 
     def __post_init__(self) -> None:
         check_fields(self, "keyframes", {
             "translation": num(0, lo_open=True), "rotation_deg": num(0, 180, lo_open=True),
             "min_overlap": num(0, 1), "max_interval": count(1, 10000),
             "window": count(1, 1000), "evidence_keyframes": count(1, 10000),
-            "defer_suspect": FLAG})
+            "defer_suspect": FLAG, "storage": choice("float32", "compact")})
 
 
 @dataclass

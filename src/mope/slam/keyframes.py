@@ -3,7 +3,9 @@ the keyframe store.
 
 Keyframes are stored at the MAPPING resolution (memory bounded); the uncertainty features are
 kept only while a keyframe is in the mapping window (they are needed to train the uncertainty
-model and to re-predict beta), older keyframes keep the beta last predicted for them.
+model and to re-predict beta), older keyframes keep the beta last predicted for them. With
+``keyframes.storage = "compact"`` the images are kept at reduced precision (rgb uint8, depth,
+p and beta float16) and read back as float32.
 """
 
 from __future__ import annotations
@@ -11,12 +13,43 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from enum import Enum
-from typing import NamedTuple
+from typing import Literal, NamedTuple
 
 import torch
 from torch import Tensor
 
 from mope.slam.config import KeyframeConfig
+
+KeyframeStorage = Literal["float32", "compact"]
+_COMPACT = {"rgb": torch.uint8, "depth": torch.float16, "p": torch.float16,
+            "beta": torch.float16}
+"""Stored dtype of each image field under ``storage = "compact"``."""
+
+
+class _Image:
+    """A keyframe image field: kept in the keyframe's storage dtype, read as float32.
+
+    A dataclass field whose default is this descriptor goes through ``__set__`` in
+    ``__init__``; raising AttributeError on class access leaves the field without a default."""
+
+    def __set_name__(self, owner, name: str) -> None:
+        self.name, self.slot = name, "_" + name
+
+    def __get__(self, obj, owner=None) -> Tensor:
+        if obj is None:
+            raise AttributeError(self.name)
+        t = obj.__dict__[self.slot]
+        if t.dtype == torch.uint8:
+            return t.to(torch.float32) / 255
+        return t.to(torch.float32) if t.dtype == torch.float16 else t
+
+    def __set__(self, obj, value: Tensor) -> None:
+        if obj.__dict__.get("storage", "float32") == "compact":
+            to = _COMPACT[self.name]
+            if to == torch.uint8:  # rgb in [0, 1]: 1/510 at most, below the 8-bit input's step
+                value = (value.clamp(0, 1) * 255).round()
+            value = value.to(to)
+        obj.__dict__[self.slot] = value
 
 
 @dataclass
@@ -27,18 +60,35 @@ class Keyframe:
     """Frame index in the sequence."""
     pose_c2w: Tensor
     """(4,4) float64 tracked pose."""
-    rgb: Tensor
-    """(h,w,3) float32 image."""
-    depth: Tensor
-    """(h,w) float32 depth prior D_t (0 = invalid)."""
-    p: Tensor
-    """(h,w) dynamic posterior p_t."""
-    beta: Tensor
+    rgb: Tensor = _Image()
+    """(h,w,3) image in [0, 1], read as float32."""
+    depth: Tensor = _Image()
+    """(h,w) depth prior D_t (0 = invalid), read as float32."""
+    p: Tensor = _Image()
+    """(h,w) dynamic posterior p_t, read as float32."""
+    beta: Tensor = _Image()
     """(h,w) uncertainty beta_t (re-predicted while the keyframe is in the window)."""
     feats: Tensor | None
     """(C,hc,wc) uncertainty features (dropped when the keyframe leaves the window)."""
     m_sem: Tensor | None
     """(h,w) bool semantic person mask M_sem, or None."""
+    storage: KeyframeStorage = "float32"
+    """How the images are kept: float32 as given, or compact (``_COMPACT``)."""
+
+    def __post_init__(self) -> None:
+        self.store(self.storage)
+
+    def store(self, storage: KeyframeStorage) -> None:
+        """Keep the images as ``storage`` from now on (beta set later follows it too)."""
+        images = {name: getattr(self, name) for name in _COMPACT}
+        self.storage = storage
+        for name, t in images.items():
+            setattr(self, name, t)
+
+    def nbytes(self) -> int:
+        """Bytes of the stored images and the person mask (the pose and features aside)."""
+        ts = [self.__dict__["_" + name] for name in _COMPACT] + [self.m_sem]
+        return sum(t.numel() * t.element_size() for t in ts if t is not None)
 
 
 def rotation_angle_deg(R: Tensor) -> float:
@@ -121,6 +171,7 @@ class KeyframeManager:
         return self.keyframes[-1] if self.keyframes else None
 
     def add(self, kf: Keyframe) -> None:
+        kf.store(self.cfg.storage)
         self.keyframes.append(kf)
         # features only for the window (the rest keep their last beta)
         for old in self.keyframes[:-self.cfg.window]:
