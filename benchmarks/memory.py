@@ -8,11 +8,15 @@ Runs the system once per length, each in its own process (a process's peak RSS o
 runs cannot share one). Every frame the child samples its current RSS (/proc/self/statm) and the
 size of the state that is allowed to grow: the map (the Gaussians' parameters, 14 float32 each)
 and the keyframe store (image, depth, posterior and uncertainty at mapping resolution, plus the
-person mask). Printed per length, side by side with the shortest run: peak RSS, the state at the
-end, the rest (RSS - state), and the process's peak including the evaluation after the run (its
-renders for metrics.json); for the longest run, the rest's slope over its second half in
-MB per 100 frames -- near 0 when nothing but the map and the keyframes grows. ``DIR/memory.png``
-plots the RSS, the state and the rest per frame for every run.
+person mask, in the precision ``keyframes.storage`` keeps them). Each run's folder gets the
+samples as they come (``memory_samples.tsv``) and all of them at the end (``memory.json``).
+Printed per length, side by side with the shortest run: peak RSS, the state at the end, the rest
+(RSS - state), and the process's peak including the evaluation after the run (its renders for
+metrics.json); for the longest run, the rest's slope over its second half in MB per 100 frames
+-- near 0 when nothing but the map and the keyframes grows -- and its state split into map and
+keyframes. ``DIR/memory.png`` plots the RSS, the state and the rest per frame for every run;
+``--json OUT`` writes the command, the date and each run's numbers without the per-frame samples
+(the format docs/benchmarks/ renders).
 
 Working memory that scales with the map (gradients, Adam moments, the rasteriser's per-Gaussian
 buffers, the cleanup's projections into the evidence keyframes) also lands in "rest" while the
@@ -26,6 +30,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import shlex
 import subprocess
 import sys
 from pathlib import Path
@@ -34,11 +39,20 @@ GAUSSIAN_BYTES = 14 * 4  # means 3, quats 4, log-scales 3, opacity 1, colours 3 
 
 
 def keyframe_bytes(cfg, width: int, height: int) -> int:
-    """Bytes one keyframe keeps for the whole run (mope.slam.keyframes.Keyframe, features
-    aside: they are dropped when the keyframe leaves the window)."""
+    """Bytes one keyframe keeps for the whole run (mope.slam.keyframes.Keyframe as stored under
+    ``keyframes.storage``, with its person mask; features aside: they are dropped when the
+    keyframe leaves the window)."""
+    import torch
+
+    from mope.slam.keyframes import Keyframe
+
     s = cfg.mapping.resolution_scale
-    px = round(width * s) * round(height * s)
-    return px * (3 + 1 + 1 + 1) * 4 + px  # rgb, depth, p, beta (float32) + m_sem (bool)
+    h, w = round(height * s), round(width * s)
+    z = torch.zeros(h, w)
+    kf = Keyframe(index=0, pose_c2w=torch.eye(4, dtype=torch.float64), rgb=torch.zeros(h, w, 3),
+                  depth=z, p=z, beta=z, feats=None, m_sem=torch.zeros(h, w, dtype=torch.bool),
+                  storage=cfg.keyframes.storage)
+    return kf.nbytes()
 
 
 def pingpong_index(k: int, base: int) -> int:
@@ -89,19 +103,28 @@ def child(data: Path, out: Path, method: str, width: int, height: int, overrides
     cfg = preset_config(method, parse_overrides(overrides))
     kf_b = keyframe_bytes(cfg, width, height)
     samples: list[tuple[int, float, float]] = []  # (frame, rss MB, state MB)
-    kfs = 0
+    kfs = gauss = 0
+    # one line per frame as it comes: a long soak can be watched, and a killed one keeps its data
+    log = (out / "memory_samples.tsv").open("w", buffering=1)
+    log.write("frame\trss_mb\tstate_mb\tkeyframes\tgaussians\n")
 
     def on_frame(i, res):
-        nonlocal kfs
+        nonlocal kfs, gauss
         kfs += int(res.is_keyframe)
-        state = (res.info["num_gaussians"] * GAUSSIAN_BYTES + kfs * kf_b) / 2**20
+        gauss = res.info["num_gaussians"]
+        state = (gauss * GAUSSIAN_BYTES + kfs * kf_b) / 2**20
         samples.append((i, current_rss_mb(), state))
+        log.write(f"{i}\t{samples[-1][1]:.1f}\t{state:.2f}\t{kfs}\t{gauss}\n")
 
     # overwrite: the script owns the folder (it also holds the script's memory.json)
     r = run_slam(data, out, cfg, progress=False, on_frame=on_frame, overwrite=True)
+    log.close()
+    # the state at the last frame, split (the run's final refinement and cleanup come after)
     return {"frames": len(samples), "keyframes": kfs, "gaussians": r["metrics"]["num_gaussians"],
             "peak_rss_mb": r["timing"]["peak_rss_mb"], "peak_rss_eval_mb": peak_rss_mb(),
-            "samples": samples}
+            "map_mb": gauss * GAUSSIAN_BYTES / 2**20,
+            "keyframes_mb": kfs * kf_b / 2**20, "keyframe_storage": cfg.keyframes.storage,
+            "rest_slope_mb_per_100": slope_per_100(samples), "samples": samples}
 
 
 def slope_per_100(samples: list) -> float | None:
@@ -164,8 +187,31 @@ def main(argv=None) -> int:
     print(f"plot: {png}")
     if a.json:
         a.json.parent.mkdir(parents=True, exist_ok=True)
-        a.json.write_text(json.dumps(results, indent=2))
+        cmd = "python benchmarks/memory.py " + shlex.join(sys.argv[1:] if argv is None else argv)
+        a.json.write_text(json.dumps(record(results, cmd, a), indent=2) + "\n")
     return 0
+
+
+def summary(r: dict) -> dict:
+    """One run without its per-frame samples (they stay in the run folder's memory.json), with
+    the rest (RSS - state) at its first frame, half way and its last frame."""
+    out = {k: v for k, v in r.items() if k != "samples"}
+    rest = [x[1] - x[2] for x in r["samples"]]
+    out.update(state_mb=r["samples"][-1][2], rest_first_mb=rest[0],
+               rest_half_mb=rest[len(rest) // 2], rest_last_mb=rest[-1], rest_max_mb=max(rest))
+    return out
+
+
+def record(results: dict, command: str, a) -> dict:
+    """What ``--json`` writes (docs/benchmarks/ renders it): the command, the date, the setting
+    and every run's ``summary``."""
+    import datetime
+
+    return {"memory": {"command": command, "date": datetime.date.today().isoformat(),
+                       "scenario": a.scenario, "method": a.method, "width": a.width,
+                       "height": a.height, "seed": a.seed, "pingpong": a.pingpong,
+                       "overrides": list(a.set),
+                       "runs": {str(n): summary(r) for n, r in sorted(results.items())}}}
 
 
 def plot(results: dict, path: Path) -> Path:
@@ -186,8 +232,12 @@ def plot(results: dict, path: Path) -> Path:
         low.plot(f, [x[1] - x[2] - rest0 for x in r["samples"]], color=c,
                  label=f"{n}: rest, growth")
         low.plot(f, [x[2] for x in r["samples"]], "--", color=c, label=f"{n}: map + keyframes")
+    n = max(results)
+    slope = slope_per_100(results[n]["samples"])
+    top.set_title(f"RSS per frame; {n} frames: RSS - state over the second half "
+                  f"{'n/a' if slope is None else f'{slope:+.1f}'} MB per 100 frames", fontsize=9)
     top.set_ylabel("RSS MB")
-    low.set_ylabel("MB")
+    low.set_ylabel("MB (rest: RSS - state)")
     low.set_xlabel("frame")
     for ax in (top, low):
         ax.grid(True, alpha=0.3)
@@ -218,6 +268,9 @@ def table(results: dict) -> str:
     s = slope_per_100(longest["samples"])
     lines.append(f"longest run ({max(results)} frames): RSS - state over its second half "
                  f"{'n/a' if s is None else f'{s:+.1f}'} MB per 100 frames")
+    if "map_mb" in longest:
+        lines.append(f"its state at the last frame: map {longest['map_mb']:.1f} MB, keyframes "
+                     f"{longest['keyframes_mb']:.1f} MB ({longest['keyframe_storage']})")
     return "\n".join(lines)
 
 

@@ -19,6 +19,11 @@ def test_keyframe_bytes_follow_the_mapping_resolution(mem_bench):
     assert mem_bench.keyframe_bytes(cfg, 320, 240) == 160 * 120 * 25
     cfg.mapping.resolution_scale = 1.0
     assert mem_bench.keyframe_bytes(cfg, 64, 48) == 64 * 48 * 25
+    # compact: rgb uint8 (3 B), depth, p, beta float16 (6 B), the mask (1 B)
+    cfg.keyframes.storage = "compact"
+    assert mem_bench.keyframe_bytes(cfg, 64, 48) == 64 * 48 * 10
+    cfg.mapping.resolution_scale = 0.5
+    assert mem_bench.keyframe_bytes(cfg, 640, 480) == 320 * 240 * 10
 
 
 def test_slope_is_that_of_rss_minus_state_over_the_second_half(mem_bench):
@@ -44,6 +49,27 @@ def test_table_compares_each_length_with_the_shortest(mem_bench):
     assert rows["240"][3:] == ["880", "1.10", "40.0", "790", "+10", "890"]
     # second half of the 240-frame run: rest 795 at frame 120, 790 at 239 -> -4.2 MB / 100 frames
     assert "240 frames): RSS - state over its second half -4.2 MB per 100 frames" in text
+
+
+def test_table_splits_the_state_and_json_drops_the_samples(mem_bench):
+    import argparse
+
+    run = {"keyframes": 3, "gaussians": 500, "peak_rss_mb": 900.0, "peak_rss_eval_mb": 910.0,
+           "map_mb": 2.5, "keyframes_mb": 5.75, "keyframe_storage": "compact",
+           "samples": [(0, 700.0, 1.0), (1, 720.0, 2.0), (2, 745.0, 3.0), (3, 746.0, 8.25)]}
+    assert "its state at the last frame: map 2.5 MB, keyframes 5.8 MB (compact)" in \
+        mem_bench.table({4: run})
+    a = argparse.Namespace(scenario="static", method="mope", width=640, height=480, seed=0,
+                           pingpong=60, set=["mapping.iterations=5"])
+    doc = mem_bench.record({4: run}, "python benchmarks/memory.py --frames 4", a)["memory"]
+    assert doc["command"] == "python benchmarks/memory.py --frames 4"
+    assert (doc["width"], doc["pingpong"], doc["overrides"]) == (640, 60, ["mapping.iterations=5"])
+    r = doc["runs"]["4"]
+    assert "samples" not in r and r["peak_rss_mb"] == 900.0
+    # rest = RSS - state per frame: 699, 718, 742, 737.75
+    assert (r["rest_first_mb"], r["rest_half_mb"], r["rest_last_mb"], r["rest_max_mb"]) == \
+        (699.0, 742.0, 737.75, 742.0)
+    assert r["state_mb"] == 8.25
 
 
 def test_pingpong_plays_the_base_forward_and_back(mem_bench, tmp_path):
