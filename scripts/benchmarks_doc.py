@@ -3,10 +3,12 @@
     python scripts/benchmarks_doc.py           # rewrite the generated section
     python scripts/benchmarks_doc.py --check   # exit 1 when the section is out of date
 
-Two kinds of file. What ``python benchmarks/slam.py ... --json docs/benchmarks/NAME.json``
+Three kinds of file. What ``python benchmarks/slam.py ... --json docs/benchmarks/NAME.json``
 writes: one seed ``{scenario: {method: {"metrics", "timing", "runs"}}}``, or several seeds
 ``{"seeds": {seed: {...}}, "summary": {scenario: {...}}}`` (``benchmarks.slam.summarize``); each
-becomes a table under its name. And earlier measurements whose run left no JSON, transcribed
+becomes a table under its name. What ``python benchmarks/memory.py ... --json`` writes
+(``{"memory": {"command", "date", ..., "runs": {frames: {...}}}}``): its command and date and a
+table of its runs, under its name. And earlier measurements whose run left no JSON, transcribed
 with the values as they were recorded: ``{"earlier_measurement": {"what", "command", "date",
 "results": [{"quantity", "value", "decimals", "unit"}], "note"?}}``; together they become one
 table, "Earlier measurements". All of it goes between the ``<!-- generated:begin -->`` and
@@ -63,6 +65,25 @@ def _seeds(doc: dict) -> list[str]:
     return rows
 
 
+def _memory(doc: dict) -> list[str]:
+    m = doc["memory"]
+    what = f"{m['width']}x{m['height']}, {m['scenario']}, {m['method']}"
+    if m.get("pingpong"):
+        what += f", a {m['pingpong']}-frame sequence played forward and back"
+    rows = [f"`{m['command']}` ({m['date']}; {what})", "",
+            "| frames | keyframes | Gaussians | peak RSS MB | with eval MB | map MB | "
+            "keyframes MB | keyframe storage | rest MB first / half / last | "
+            "rest slope, 2nd half, MB per 100 frames |", "|---" * 10 + "|"]
+    for n, r in m["runs"].items():
+        slope = r["rest_slope_mb_per_100"]
+        rest = " / ".join(f"{r[k]:.0f}" for k in ("rest_first_mb", "rest_half_mb", "rest_last_mb"))
+        rows.append(f"| {n} | {r['keyframes']} | {r['gaussians']} | {_f(r['peak_rss_mb'], 1, 0)} | "
+                    f"{_f(r['peak_rss_eval_mb'], 1, 0)} | {_f(r['map_mb'], 1, 1)} | "
+                    f"{_f(r['keyframes_mb'], 1, 1)} | {r['keyframe_storage']} | {rest} | "
+                    f"{'n/a' if slope is None else f'{slope:+.1f}'} |")
+    return rows
+
+
 def _earlier(docs: list[tuple[Path, dict]]) -> list[str]:
     rows = ["| what | command | measured | result |", "|---|---|---|---|"]
     for path, doc in docs:
@@ -90,10 +111,15 @@ def render(files: list[Path]) -> str:
                 _earlier([(path, doc)])  # a malformed file fails here, named
                 earlier.append((path, doc))
                 continue
-            rows = _seeds(doc) if "summary" in doc and "seeds" in doc else _one_seed(doc)
+            if isinstance(doc, dict) and "memory" in doc:
+                rows = _memory(doc)
+            elif "summary" in doc and "seeds" in doc:
+                rows = _seeds(doc)
+            else:
+                rows = _one_seed(doc)
         except (KeyError, TypeError, AttributeError, ValueError) as e:
-            raise SystemExit(f"{path}: not the format benchmarks/slam.py --json writes "
-                             f"or an earlier measurement's (missing or bad {e})") from None
+            raise SystemExit(f"{path}: not the format benchmarks/slam.py or memory.py --json "
+                             f"writes or an earlier measurement's (missing or bad {e})") from None
         parts.append("\n".join([f"### {Path(path).stem}", "", *rows]))
     if earlier:
         parts.append("\n".join([

@@ -67,6 +67,32 @@ def test_seeds_table_and_section_replacement(tmp_path):
         bd.render([bad])
 
 
+def test_memory_table(tmp_path):
+    bd = _script()
+    run = {"frames": 1000, "keyframes": 140, "gaussians": 91234, "peak_rss_mb": 1234.4,
+           "peak_rss_eval_mb": 1240.6, "map_mb": 4.873, "keyframes_mb": 262.5,
+           "keyframe_storage": "float32", "rest_slope_mb_per_100": -0.04, "state_mb": 267.4,
+           "rest_first_mb": 798.6, "rest_half_mb": 901.2, "rest_last_mb": 899.7,
+           "rest_max_mb": 950.0}
+    f = tmp_path / "memory_soak.json"
+    f.write_text(json.dumps({"memory": {
+        "command": "python benchmarks/memory.py --frames 1000", "date": "2026-12-17",
+        "scenario": "static", "method": "mope", "width": 640, "height": 480, "seed": 0,
+        "pingpong": 60, "overrides": [], "runs": {"1000": run}}}))
+    lines = bd.render([f]).splitlines()
+    assert lines[0] == "### memory_soak"
+    assert lines[2] == ("`python benchmarks/memory.py --frames 1000` (2026-12-17; 640x480, "
+                        "static, mope, a 60-frame sequence played forward and back)")
+    assert lines[6] == "| 1000 | 140 | 91234 | 1234 | 1241 | 4.9 | 262.5 | float32 | " \
+                       "799 / 901 / 900 | -0.0 |"
+    del run["map_mb"]
+    f.write_text(json.dumps({"memory": {"command": "c", "date": "d", "scenario": "static",
+                                        "method": "mope", "width": 1, "height": 1,
+                                        "runs": {"1": run}}}))
+    with pytest.raises(SystemExit, match="memory_soak.json: not the format"):
+        bd.render([f])
+
+
 def test_seeds_table_has_the_peers_columns(tmp_path):
     bd = _script()
     f = tmp_path / "peers.json"
