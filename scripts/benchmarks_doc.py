@@ -7,11 +7,13 @@ Three kinds of file. What ``python benchmarks/slam.py ... --json docs/benchmarks
 writes: one seed ``{scenario: {method: {"metrics", "timing", "runs"}}}``, or several seeds
 ``{"seeds": {seed: {...}}, "summary": {scenario: {...}}}`` (``benchmarks.slam.summarize``); each
 becomes a table under its name. What ``python benchmarks/memory.py ... --json`` writes
-(``{"memory": {"command", "date", ..., "runs": {frames: {...}}}}``): its command and date and a
-table of its runs, under its name. And earlier measurements whose run left no JSON, transcribed
-with the values as they were recorded: ``{"earlier_measurement": {"what", "command", "date",
-"results": [{"quantity", "value", "decimals", "unit"}], "note"?}}``; together they become one
-table, "Earlier measurements". All of it goes between the ``<!-- generated:begin -->`` and
+(``{"memory": {"command", "date", ..., "runs": {frames: {...}}}}``, optionally with
+``"keyframe_storage_effect": {"command", "date", "runs": [...]}``, the ATE and PSNR of runs with
+each ``keyframes.storage``): its command and date and a table of its runs, under its name. And
+earlier measurements whose run left no JSON, transcribed with the values as they were recorded:
+``{"earlier_measurement": {"what", "command", "date", "results": [{"quantity", "value",
+"decimals", "unit"}], "note"?}}``; together they become one table, "Earlier measurements".
+All of it goes between the ``<!-- generated:begin -->`` and
 ``<!-- generated:end -->`` lines of docs/benchmarks.md; the rest of the page is left alone.
 """
 
@@ -81,6 +83,16 @@ def _memory(doc: dict) -> list[str]:
                     f"{_f(r['peak_rss_eval_mb'], 1, 0)} | {_f(r['map_mb'], 1, 1)} | "
                     f"{_f(r['keyframes_mb'], 1, 1)} | {r['keyframe_storage']} | {rest} | "
                     f"{'n/a' if slope is None else f'{slope:+.1f}'} |")
+    effect = m.get("keyframe_storage_effect")
+    if effect:  # ATE and PSNR of the same runs with the keyframes kept float32 and compact
+        rows += ["", f"`{effect['command']}` ({effect['date']})", "",
+                 "| scenario | keyframe storage | keyframes | keyframes MB | ATE cm | PSNR dB | "
+                 "ghost PSNR dB | bg PSNR dB |", "|---" * 8 + "|"]
+        for r in effect["runs"]:
+            rows.append(f"| {r['scenario']} | {r['storage']} | {r['keyframes']} | "
+                        f"{_f(r['keyframes_mb'], 1, 1)} | {_f(r['ate_m'], 100)} | "
+                        f"{_f(r['psnr_db'])} | {_f(r.get('ghost_psnr_db'))} | "
+                        f"{_f(r.get('bg_psnr_db'))} |")
     return rows
 
 

@@ -85,6 +85,15 @@ def test_memory_table(tmp_path):
                         "static, mope, a 60-frame sequence played forward and back)")
     assert lines[6] == "| 1000 | 140 | 91234 | 1234 | 1241 | 4.9 | 262.5 | float32 | " \
                        "799 / 901 / 900 | -0.0 |"
+    effect = {"command": "python benchmarks/slam.py --frames 240", "date": "2026-12-17",
+              "runs": [{"scenario": "static", "storage": "compact", "keyframes": 40,
+                        "keyframes_mb": 0.73, "ate_m": 0.00651, "psnr_db": 27.456,
+                        "ghost_psnr_db": None, "bg_psnr_db": 26.0}]}
+    f.write_text(json.dumps({"memory": {**json.loads(f.read_text())["memory"],
+                                        "keyframe_storage_effect": effect}}))
+    lines = bd.render([f]).splitlines()
+    assert lines[8] == "`python benchmarks/slam.py --frames 240` (2026-12-17)"
+    assert lines[12] == "| static | compact | 40 | 0.7 | 0.65 | 27.46 | n/a | 26.00 |"
     del run["map_mb"]
     f.write_text(json.dumps({"memory": {"command": "c", "date": "d", "scenario": "static",
                                         "method": "mope", "width": 1, "height": 1,
