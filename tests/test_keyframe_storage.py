@@ -92,3 +92,18 @@ def test_storage_is_checked_by_name():
     for bad in ("half", "float16", 16, None):
         with pytest.raises(ConfigError, match=r"keyframes\.storage"):
             apply_overrides(SlamConfig(), {"keyframes.storage": bad})
+
+
+def test_a_checkpointed_keyframe_keeps_its_storage_and_values():
+    from mope.slam.keyframes import keyframe_from_state, keyframe_state
+
+    for storage, nbytes in (("compact", H * W * 10), ("float32", H * W * 25)):
+        kf = _keyframe(storage)
+        state = keyframe_state(kf)
+        assert state["storage"] == storage
+        # the compact images go into the checkpoint as kept, not decoded to float32
+        assert sum(state[k].nbytes for k in ("rgb", "depth", "p", "beta", "m_sem")) == nbytes
+        back = keyframe_from_state(state)
+        assert back.storage == storage and back.nbytes() == nbytes
+        for name in ("rgb", "depth", "p", "beta", "m_sem", "feats", "pose_c2w"):
+            assert torch.equal(getattr(back, name), getattr(kf, name)), name

@@ -85,9 +85,13 @@ class Keyframe:
         for name, t in images.items():
             setattr(self, name, t)
 
+    def stored(self, name: str) -> Tensor:
+        """The image field ``name`` as kept (uint8 / float16 under compact), not decoded."""
+        return self.__dict__["_" + name]
+
     def nbytes(self) -> int:
         """Bytes of the stored images and the person mask (the pose and features aside)."""
-        ts = [self.__dict__["_" + name] for name in _COMPACT] + [self.m_sem]
+        ts = [self.stored(name) for name in _COMPACT] + [self.m_sem]
         return sum(t.numel() * t.element_size() for t in ts if t is not None)
 
 
@@ -208,10 +212,11 @@ class KeyframeManager:
 
 
 def keyframe_state(kf: Keyframe) -> dict:
-    """A keyframe as a dict of CPU tensors (None kept), for torch.save."""
+    """A keyframe as a dict of CPU tensors (None kept), for torch.save; the images as stored
+    (``Keyframe(**state)`` keeps them so under the same ``storage``)."""
     out = {}
     for f in fields(Keyframe):
-        v = getattr(kf, f.name)
+        v = kf.stored(f.name) if f.name in _COMPACT else getattr(kf, f.name)
         if isinstance(v, Tensor):
             v = v.detach().cpu()
             if v.untyped_storage().nbytes() != v.nbytes:  # a view: torch.save writes its storage
