@@ -3,6 +3,7 @@
     python benchmarks/memory.py [--frames 60 240 480] [--scenario static] [--method mope]
                                 [--pingpong B] [--width 320] [--height 240] [--out DIR]
                                 [--set KEY=VALUE ...] [--json OUT]
+    python benchmarks/memory.py --samples RUN_DIR ... [--out DIR] [--json OUT]
 
 Runs the system once per length, each in its own process (a process's peak RSS only grows, so
 runs cannot share one). Every frame the child samples its current RSS (/proc/self/statm) and the
@@ -16,7 +17,8 @@ metrics.json); for the longest run, the rest's slope over its second half in MB 
 -- near 0 when nothing but the map and the keyframes grows -- and its state split into map and
 keyframes. ``DIR/memory.png`` plots the RSS, the state and the rest per frame for every run;
 ``--json OUT`` writes the command, the date and each run's numbers without the per-frame samples
-(the format docs/benchmarks/ renders).
+(the format docs/benchmarks/ renders). ``--samples RUN_DIR ...`` runs nothing: it reports the
+run folders from their ``memory_samples.tsv``, for a soak stopped before its end.
 
 Working memory that scales with the map (gradients, Adam moments, the rasteriser's per-Gaussian
 buffers, the cleanup's projections into the evidence keyframes) also lands in "rest" while the
@@ -153,12 +155,22 @@ def main(argv=None) -> int:
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                     help="config overrides, e.g. mapping.densify_grad=1e9")
+    ap.add_argument("--samples", nargs="+", type=Path, default=None, metavar="RUN_DIR",
+                    help="no runs: summarise these run folders from their memory_samples.tsv "
+                         "(a run stopped before its end)")
     ap.add_argument("--child", nargs=2, type=Path, metavar=("DATA", "OUT"), help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.child:
         res = child(a.child[0], a.child[1], a.method, a.width, a.height, a.set)
         (a.child[1] / "memory.json").write_text(json.dumps(res))
         return 0
+
+    if a.samples:
+        results = {}
+        for d in a.samples:
+            r = from_samples(d)
+            results[r["frames"]] = r
+        return report(results, a, argv, a.out / "memory.png")
 
     from mope.synth import SynthConfig, generate
 
@@ -182,14 +194,39 @@ def main(argv=None) -> int:
                         a.method, "--width", str(a.width), "--height", str(a.height),
                         "--set", *a.set], check=True)
         results[n] = json.loads((out / "memory.json").read_text())
+    return report(results, a, argv, a.out / "memory.png")
+
+
+def report(results: dict, a, argv, png: Path) -> int:
     print(table(results))
-    png = plot(results, a.out / "memory.png")
-    print(f"plot: {png}")
+    print(f"plot: {plot(results, png)}")
     if a.json:
         a.json.parent.mkdir(parents=True, exist_ok=True)
         cmd = "python benchmarks/memory.py " + shlex.join(sys.argv[1:] if argv is None else argv)
         a.json.write_text(json.dumps(record(results, cmd, a), indent=2) + "\n")
     return 0
+
+
+def from_samples(run: Path) -> dict:
+    """A run's result from its ``memory_samples.tsv`` alone (a run stopped before its end wrote
+    no memory.json): the peak RSS is the largest sample (no process peak, no evaluation), the
+    keyframe storage is that of the run's config.json."""
+    rows = [ln.split("\t") for ln in (run / "memory_samples.tsv").read_text().splitlines()[1:]
+            if ln.strip()]
+    if not rows:
+        raise SystemExit(f"{run}: memory_samples.tsv holds no samples")
+    samples = [(int(f), float(rss), float(st)) for f, rss, st, _, _ in rows]
+    kfs, gauss = int(rows[-1][3]), int(rows[-1][4])
+    storage = "float32"
+    cfg = run / "config.json"
+    if cfg.is_file():
+        storage = json.loads(cfg.read_text())["resolved"]["keyframes"].get("storage", storage)
+    map_mb = gauss * GAUSSIAN_BYTES / 2**20
+    return {"frames": len(samples), "keyframes": kfs, "gaussians": gauss,
+            "peak_rss_mb": max(x[1] for x in samples), "peak_rss_eval_mb": None,
+            "map_mb": map_mb, "keyframes_mb": samples[-1][2] - map_mb,
+            "keyframe_storage": storage, "rest_slope_mb_per_100": slope_per_100(samples),
+            "stopped_early": True, "samples": samples}
 
 
 def summary(r: dict) -> dict:
@@ -263,7 +300,7 @@ def table(results: dict) -> str:
         lines.append(f"{n:>6} {r['keyframes']:>4} {r['gaussians']:>7} {r['peak_rss_mb']:>12.0f} "
                      f"{r['peak_rss_mb'] / base['peak_rss_mb']:>8.2f} {state:>9.1f} "
                      f"{rss - state:>8.0f} {rss - state - b_rest:>+13.0f} "
-                     f"{r.get('peak_rss_eval_mb', math.nan):>13.0f}")
+                     f"{r.get('peak_rss_eval_mb') or math.nan:>13.0f}")
     longest = results[max(results)]
     s = slope_per_100(longest["samples"])
     lines.append(f"longest run ({max(results)} frames): RSS - state over its second half "

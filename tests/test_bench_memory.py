@@ -72,6 +72,29 @@ def test_table_splits_the_state_and_json_drops_the_samples(mem_bench):
     assert r["state_mb"] == 8.25
 
 
+def test_a_stopped_run_is_read_back_from_its_streamed_samples(mem_bench, tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    # 3 frames; the last: 2 keyframes, 10000 Gaussians = 0.534 MB of map in a 4.5 MB state
+    (run / "memory_samples.tsv").write_text(
+        "frame\trss_mb\tstate_mb\tkeyframes\tgaussians\n"
+        "0\t800.0\t2.00\t1\t9000\n1\t850.5\t2.00\t1\t9000\n2\t840.0\t4.50\t2\t10000\n")
+    (run / "config.json").write_text('{"resolved": {"keyframes": {"storage": "compact"}}}')
+    r = mem_bench.from_samples(run)
+    assert (r["frames"], r["keyframes"], r["gaussians"]) == (3, 2, 10000)
+    assert r["peak_rss_mb"] == 850.5 and r["peak_rss_eval_mb"] is None and r["stopped_early"]
+    assert r["map_mb"] == pytest.approx(10000 * 56 / 2**20)
+    assert r["keyframes_mb"] == pytest.approx(4.5 - 10000 * 56 / 2**20)
+    assert r["keyframe_storage"] == "compact"
+    assert r["samples"][1] == (1, 850.5, 2.0)
+    # second half: frames 1, 2 with rest 848.5, 835.5 -> -13 MB per frame
+    assert r["rest_slope_mb_per_100"] == pytest.approx(-1300.0)
+    assert "   3    2   10000          850" in mem_bench.table({3: r})
+    (run / "memory_samples.tsv").write_text("frame\trss_mb\tstate_mb\tkeyframes\tgaussians\n")
+    with pytest.raises(SystemExit, match="holds no samples"):
+        mem_bench.from_samples(run)
+
+
 def test_pingpong_plays_the_base_forward_and_back(mem_bench, tmp_path):
     assert [mem_bench.pingpong_index(k, 4) for k in range(10)] == [0, 1, 2, 3, 2, 1, 0, 1, 2, 3]
     assert [mem_bench.pingpong_index(k, 1) for k in range(3)] == [0, 0, 0]
