@@ -79,6 +79,7 @@ def _memory(doc: dict) -> list[str]:
     for n, r in m["runs"].items():
         slope = r["rest_slope_mb_per_100"]
         rest = " / ".join(f"{r[k]:.0f}" for k in ("rest_first_mb", "rest_half_mb", "rest_last_mb"))
+        n = f"{n}, stopped early" if r.get("stopped_early") else n  # memory.py --samples
         rows.append(f"| {n} | {r['keyframes']} | {r['gaussians']} | {_f(r['peak_rss_mb'], 1, 0)} | "
                     f"{_f(r['peak_rss_eval_mb'], 1, 0)} | {_f(r['map_mb'], 1, 1)} | "
                     f"{_f(r['keyframes_mb'], 1, 1)} | {r['keyframe_storage']} | {rest} | "

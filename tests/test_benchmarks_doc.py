@@ -94,6 +94,12 @@ def test_memory_table(tmp_path):
     lines = bd.render([f]).splitlines()
     assert lines[8] == "`python benchmarks/slam.py --frames 240` (2026-12-17)"
     assert lines[12] == "| static | compact | 40 | 0.7 | 0.65 | 27.46 | n/a | 26.00 |"
+    run.update(stopped_early=True, peak_rss_eval_mb=None)  # memory.py --samples
+    doc = json.loads(f.read_text())
+    doc["memory"]["runs"] = {"1000": run}
+    f.write_text(json.dumps(doc))
+    lines = bd.render([f]).splitlines()
+    assert lines[6].startswith("| 1000, stopped early | 140 | 91234 | 1234 | n/a | 4.9 |")
     del run["map_mb"]
     f.write_text(json.dumps({"memory": {"command": "c", "date": "d", "scenario": "static",
                                         "method": "mope", "width": 1, "height": 1,
