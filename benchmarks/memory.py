@@ -170,6 +170,9 @@ def main(argv=None) -> int:
         for d in a.samples:
             r = from_samples(d)
             results[r["frames"]] = r
+        # the setting as the runs had it (their run.json), for the JSON
+        a.width, a.height, a.set = r.pop("width", a.width), r.pop("height", a.height), \
+            r.pop("overrides", a.set)
         return report(results, a, argv, a.out / "memory.png")
 
     from mope.synth import SynthConfig, generate
@@ -210,7 +213,8 @@ def report(results: dict, a, argv, png: Path) -> int:
 def from_samples(run: Path) -> dict:
     """A run's result from its ``memory_samples.tsv`` alone (a run stopped before its end wrote
     no memory.json): the peak RSS is the largest sample (no process peak, no evaluation), the
-    keyframe storage is that of the run's config.json."""
+    keyframe storage is that of the run's config.json; the size and overrides the child was
+    given (its run.json's command) come along as width, height and overrides."""
     rows = [ln.split("\t") for ln in (run / "memory_samples.tsv").read_text().splitlines()[1:]
             if ln.strip()]
     if not rows:
@@ -222,7 +226,15 @@ def from_samples(run: Path) -> dict:
     if cfg.is_file():
         storage = json.loads(cfg.read_text())["resolved"]["keyframes"].get("storage", storage)
     map_mb = gauss * GAUSSIAN_BYTES / 2**20
-    return {"frames": len(samples), "keyframes": kfs, "gaussians": gauss,
+    given = {}
+    if (run / "run.json").is_file():
+        cmd = json.loads((run / "run.json").read_text()).get("command", [])
+        for flag in ("--width", "--height"):
+            if flag in cmd:
+                given[flag[2:]] = int(cmd[cmd.index(flag) + 1])
+        if "--set" in cmd:
+            given["overrides"] = cmd[cmd.index("--set") + 1:]
+    return {**given, "frames": len(samples), "keyframes": kfs, "gaussians": gauss,
             "peak_rss_mb": max(x[1] for x in samples), "peak_rss_eval_mb": None,
             "map_mb": map_mb, "keyframes_mb": samples[-1][2] - map_mb,
             "keyframe_storage": storage, "rest_slope_mb_per_100": slope_per_100(samples),

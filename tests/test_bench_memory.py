@@ -1,5 +1,7 @@
 """benchmarks/memory.py's accounting, against values worked out by hand."""
 
+import json
+
 import pytest
 
 from _benchmarks import load_benchmark
@@ -80,7 +82,12 @@ def test_a_stopped_run_is_read_back_from_its_streamed_samples(mem_bench, tmp_pat
         "frame\trss_mb\tstate_mb\tkeyframes\tgaussians\n"
         "0\t800.0\t2.00\t1\t9000\n1\t850.5\t2.00\t1\t9000\n2\t840.0\t4.50\t2\t10000\n")
     (run / "config.json").write_text('{"resolved": {"keyframes": {"storage": "compact"}}}')
+    (run / "run.json").write_text(json.dumps({"command": [
+        "memory.py", "--child", "D", "O", "--method", "mope", "--width", "640", "--height", "480",
+        "--set", "mapping.iterations=3", "eval_every=50"]}))
     r = mem_bench.from_samples(run)
+    assert (r.pop("width"), r.pop("height"), r.pop("overrides")) == \
+        (640, 480, ["mapping.iterations=3", "eval_every=50"])
     assert (r["frames"], r["keyframes"], r["gaussians"]) == (3, 2, 10000)
     assert r["peak_rss_mb"] == 850.5 and r["peak_rss_eval_mb"] is None and r["stopped_early"]
     assert r["map_mb"] == pytest.approx(10000 * 56 / 2**20)
