@@ -127,9 +127,10 @@ def test_a_hand_edit_of_a_generated_table_fails_the_check(tmp_path, monkeypatch)
     bd = _script()
     text = (ROOT / "docs" / "benchmarks.md").read_text()
     block = text[text.index(bd.BEGIN):text.index(bd.END)]
-    rows = [ln for ln in block.splitlines() if ln.startswith("| ") and any(c.isdigit() for c in ln)]
+    rows = [ln for ln in block.splitlines()
+            if ln.startswith("| ") and re.search(r" \d+\.\d+ ", ln)]  # not a header
     assert rows
-    for row in (rows[0], rows[-1]):  # a measured SLAM row and an earlier measurement's
+    for row in (rows[0], rows[-1]):  # the first measured row and an earlier measurement's
         value = next(t for t in row.split() if re.fullmatch(r"\d+\.\d+", t))
         edited = row.replace(f" {value} ", f" {float(value) + 0.01:.2f} ", 1)
         assert edited != row
