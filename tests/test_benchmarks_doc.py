@@ -67,6 +67,47 @@ def test_seeds_table_and_section_replacement(tmp_path):
         bd.render([bad])
 
 
+def test_memory_table(tmp_path):
+    bd = _script()
+    run = {"frames": 1000, "keyframes": 140, "gaussians": 91234, "peak_rss_mb": 1234.4,
+           "peak_rss_eval_mb": 1240.6, "map_mb": 4.873, "keyframes_mb": 262.5,
+           "keyframe_storage": "float32", "rest_slope_mb_per_100": -0.04, "state_mb": 267.4,
+           "rest_first_mb": 798.6, "rest_half_mb": 901.2, "rest_last_mb": 899.7,
+           "rest_max_mb": 950.0}
+    f = tmp_path / "memory_soak.json"
+    f.write_text(json.dumps({"memory": {
+        "command": "python benchmarks/memory.py --frames 1000", "date": "2026-12-17",
+        "scenario": "static", "method": "mope", "width": 640, "height": 480, "seed": 0,
+        "pingpong": 60, "overrides": [], "runs": {"1000": run}}}))
+    lines = bd.render([f]).splitlines()
+    assert lines[0] == "### memory_soak"
+    assert lines[2] == ("`python benchmarks/memory.py --frames 1000` (2026-12-17; 640x480, "
+                        "static, mope, a 60-frame sequence played forward and back)")
+    assert lines[6] == "| 1000 | 140 | 91234 | 1234 | 1241 | 4.9 | 262.5 | float32 | " \
+                       "799 / 901 / 900 | -0.0 |"
+    effect = {"command": "python benchmarks/slam.py --frames 240", "date": "2026-12-17",
+              "runs": [{"scenario": "static", "storage": "compact", "keyframes": 40,
+                        "keyframes_mb": 0.73, "ate_m": 0.00651, "psnr_db": 27.456,
+                        "ghost_psnr_db": None, "bg_psnr_db": 26.0}]}
+    f.write_text(json.dumps({"memory": {**json.loads(f.read_text())["memory"],
+                                        "keyframe_storage_effect": effect}}))
+    lines = bd.render([f]).splitlines()
+    assert lines[8] == "`python benchmarks/slam.py --frames 240` (2026-12-17)"
+    assert lines[12] == "| static | compact | 40 | 0.7 | 0.65 | 27.46 | n/a | 26.00 |"
+    run.update(stopped_early=True, peak_rss_eval_mb=None)  # memory.py --samples
+    doc = json.loads(f.read_text())
+    doc["memory"]["runs"] = {"1000": run}
+    f.write_text(json.dumps(doc))
+    lines = bd.render([f]).splitlines()
+    assert lines[6].startswith("| 1000, stopped early | 140 | 91234 | 1234 | n/a | 4.9 |")
+    del run["map_mb"]
+    f.write_text(json.dumps({"memory": {"command": "c", "date": "d", "scenario": "static",
+                                        "method": "mope", "width": 1, "height": 1,
+                                        "runs": {"1": run}}}))
+    with pytest.raises(SystemExit, match="memory_soak.json: not the format"):
+        bd.render([f])
+
+
 def test_seeds_table_has_the_peers_columns(tmp_path):
     bd = _script()
     f = tmp_path / "peers.json"
@@ -86,9 +127,10 @@ def test_a_hand_edit_of_a_generated_table_fails_the_check(tmp_path, monkeypatch)
     bd = _script()
     text = (ROOT / "docs" / "benchmarks.md").read_text()
     block = text[text.index(bd.BEGIN):text.index(bd.END)]
-    rows = [ln for ln in block.splitlines() if ln.startswith("| ") and any(c.isdigit() for c in ln)]
+    rows = [ln for ln in block.splitlines()
+            if ln.startswith("| ") and re.search(r" \d+\.\d+ ", ln)]  # not a header
     assert rows
-    for row in (rows[0], rows[-1]):  # a measured SLAM row and an earlier measurement's
+    for row in (rows[0], rows[-1]):  # the first measured row and an earlier measurement's
         value = next(t for t in row.split() if re.fullmatch(r"\d+\.\d+", t))
         edited = row.replace(f" {value} ", f" {float(value) + 0.01:.2f} ", 1)
         assert edited != row
