@@ -170,7 +170,7 @@ class SlowRunFn:
         return {}
 
 
-def test_ctrl_c_cancels_the_queued_runs(data, tmp_path):
+def test_ctrl_c_cancels_the_queued_runs(data, tmp_path, default_sigint):
     import os
     import signal
     import threading

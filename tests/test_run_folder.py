@@ -106,7 +106,7 @@ def test_out_inside_data_is_refused(seq, where, capsys):
     assert sorted(p.name for p in seq.iterdir()) == before
 
 
-def test_sigint_stops_after_the_frame_and_writes_partial_outputs(seq, tmp_path):
+def test_sigint_stops_after_the_frame_and_writes_partial_outputs(seq, tmp_path, default_sigint):
     out = tmp_path / "int"
 
     def interrupt(i, res):
