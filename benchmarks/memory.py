@@ -1,4 +1,4 @@
-"""Memory target of issue 5: peak RSS must not grow with sequence length beyond the map itself.
+"""The memory target: peak RSS must not grow with sequence length beyond the map itself.
 
     python benchmarks/memory.py [--frames 60 240 480] [--scenario static] [--method mope]
                                 [--pingpong B] [--width 320] [--height 240] [--out DIR]

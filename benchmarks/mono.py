@@ -58,6 +58,9 @@ def main(argv=None) -> int:
     ap.add_argument("--depth-model-kind", choices=["relative", "metric"], default="relative")
     ap.add_argument("--warmup-frames", type=int, default=8,
                     help="untimed run of each config on this many frames first (0: none)")
+    ap.add_argument("--keep-finished", action="store_true",
+                    help="reuse a run folder that holds a completed run of the same data and "
+                         "config instead of running it again (an interrupted sweep goes on)")
     ap.add_argument("--no-progress", action="store_true")
     from mope.slam.cli import split_slam_flags
     from mope.slam.config import parse_overrides
@@ -122,17 +125,20 @@ def configs(a, data: Path, overrides: dict) -> dict:
 
 def run_one(a, scenario: str, seed: int, overrides: dict, warm: bool = False) -> dict:
     from mope import eval as ev
-    from mope.slam.api import run_slam, warm_up
+    from mope.slam.api import finished_run, run_slam, warm_up
 
     data = sequence(a, scenario, seed)
     cfgs = configs(a, data, overrides)
     if warm and a.warmup_frames > 0:
-        warm_up(data, a.out / "_warmup", list(cfgs.values()), a.warmup_frames, overwrite=True)
+        # one warm-up folder per sequence: two processes on other scenarios may share --out
+        warm_up(data, a.out / "_warmup" / data.name, list(cfgs.values()), a.warmup_frames,
+                overwrite=True)
     out = {}
     for name, cfg in cfgs.items():
         run_dir = a.out / "runs" / f"{scenario}_s{seed}" / name
         # overwrite: the script owns these folders (a rerun replaces its runs)
-        res = run_slam(data, run_dir, cfg, progress=not a.no_progress, overwrite=True)
+        res = ((finished_run(data, run_dir, cfg) if a.keep_finished else None)
+               or run_slam(data, run_dir, cfg, progress=not a.no_progress, overwrite=True))
         m, t = res["metrics"], res["timing"]
         ate = ev.evaluate_trajectory(run_dir / "traj_est.txt", data / "groundtruth.txt",
                                      align="sim3")

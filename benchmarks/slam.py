@@ -58,6 +58,9 @@ def main(argv=None) -> int:
     ap.add_argument("--synth", nargs="*", default=[], metavar="KEY=VALUE",
                     help="generator settings (SynthConfig fields, JSON values), e.g. "
                          "realism_preset=none")
+    ap.add_argument("--keep-finished", action="store_true",
+                    help="reuse a run folder that holds a completed run of the same data and "
+                         "config instead of running it again (an interrupted sweep goes on)")
     ap.add_argument("--no-progress", action="store_true")
     from mope.slam.cli import split_slam_flags
     from mope.slam.config import parse_overrides
@@ -87,7 +90,7 @@ def main(argv=None) -> int:
 def run_seed(a, seed: int, overrides: dict, runs_dir: Path, warm: bool) -> dict:
     """Both methods on every scenario of one seed (data in ``a.out``, runs in ``runs_dir``) ->
     {scenario: {method: mean + runs}}."""
-    from mope.slam.api import run_slam, warm_up
+    from mope.slam.api import finished_run, run_slam, warm_up
     from mope.slam.config import parse_overrides, preset_config
     from mope.synth import SynthConfig, generate
 
@@ -101,7 +104,7 @@ def run_seed(a, seed: int, overrides: dict, runs_dir: Path, warm: bool) -> dict:
                                  height=a.height, seed=seed, overwrite=True,
                                  progress=not a.no_progress, **synth))
         if warm and a.warmup_frames > 0 and not results:  # the methods run one after the other
-            warm_up(data, a.out / "_warmup",
+            warm_up(data, a.out / "_warmup" / data.name,
                     [preset_config(m, overrides) for m in a.methods],
                     a.warmup_frames, overwrite=True)
         runs: dict = {m: [] for m in a.methods}
@@ -110,7 +113,8 @@ def run_seed(a, seed: int, overrides: dict, runs_dir: Path, warm: bool) -> dict:
                 cfg = preset_config(method, overrides)
                 out = runs_dir / (f"{sc}_{method}" if a.repeat <= 1 else f"{sc}_{method}_r{rep}")
                 # overwrite: the script owns these folders (a rerun replaces its runs)
-                r = run_slam(data, out, cfg, progress=not a.no_progress, overwrite=True)
+                r = ((finished_run(data, out, cfg) if a.keep_finished else None)
+                     or run_slam(data, out, cfg, progress=not a.no_progress, overwrite=True))
                 runs[method].append({"metrics": r["metrics"], "timing": r["timing"]})
         results[sc] = {m: {**mean_runs(rs), "runs": rs} for m, rs in runs.items()}
         for variant in a.peers:

@@ -62,6 +62,25 @@ def test_run_json_records_the_run(seq, tmp_path):
     assert not list(out.glob("*.tmp"))
 
 
+def test_finished_run_is_reused_only_for_the_same_data_config_and_a_completed_state(seq, tmp_path):
+    from mope.slam.api import finished_run
+
+    out = tmp_path / "done"
+    cfg = _cfg(max_frames=3)
+    ran = run_slam(seq, out, cfg, progress=False)
+    kept = finished_run(seq, out, cfg)
+    assert kept is not None and kept["out"] == out
+    assert kept["metrics"]["ate_rmse_m"] == ran["metrics"]["ate_rmse_m"]
+    assert kept["timing"]["ms_per_frame"] == ran["timing"]["ms_per_frame"]
+    assert finished_run(seq, out, _cfg(max_frames=3, **{"mapping.iterations": 4})) is None
+    assert finished_run(seq, out, _cfg(max_frames=4)) is None
+    assert finished_run(tmp_path, out, cfg) is None  # other data
+    assert finished_run(seq, tmp_path / "nothing", cfg) is None
+    info = json.loads((out / "run.json").read_text())
+    (out / "run.json").write_text(json.dumps({**info, "state": "interrupted"}))
+    assert finished_run(seq, out, cfg) is None
+
+
 def test_a_foreign_folder_is_refused_and_overwrite_keeps_foreign_files(seq, tmp_path, capsys):
     out = tmp_path / "mine"
     (out / "images").mkdir(parents=True)

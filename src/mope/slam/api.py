@@ -267,6 +267,29 @@ def run_slam(data: Path, out: Path, cfg: SlamConfig, progress: bool = True,
     return {"metrics": metrics, "timing": timing, "out": out}
 
 
+def finished_run(data: Path, out: Path, cfg: SlamConfig) -> dict | None:
+    """The result of a completed run of ``cfg`` on ``data`` left in ``out``, as ``run_slam``
+    returns it (``{"metrics", "timing", "out"}``), or None: no run there, not completed, other
+    data, or a configuration whose resolved fields differ. Benchmarks use it to keep the runs an
+    interrupted sweep already finished (``--keep-finished``) instead of running them again."""
+    import json
+
+    from mope.slam.outputs import json_safe
+
+    out = Path(out)
+    try:
+        info = json.loads((out / "run.json").read_text())
+        config = json.loads((out / "config.json").read_text())
+        metrics = json.loads((out / "metrics.json").read_text())
+        timing = json.loads((out / "timing.json").read_text())
+    except (OSError, ValueError):
+        return None
+    same = (info.get("state") == "completed" and metrics.get("completed") is True
+            and info.get("data") == str(Path(data).resolve())
+            and config == json.loads(json.dumps(json_safe(config_record(cfg)))))
+    return {"metrics": metrics, "timing": timing, "out": out} if same else None
+
+
 def _now() -> str:
     from mope.slam.runfolder import _now as now
 
