@@ -3,6 +3,19 @@
 import signal
 
 import pytest
+import torch
+
+
+@pytest.fixture
+def one_thread():
+    """One torch intra-op thread for the test: results that must repeat bit for bit (a resumed
+    run, a seeded training) are compared at one fixed thread count."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(n)
 
 
 @pytest.fixture

@@ -37,11 +37,8 @@ FLAGS = ["--no-progress", *[x for k, v in FAST.items()
 
 
 @pytest.fixture(autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+def _one_thread(one_thread):
+    """Every test here compares runs bit for bit."""
 
 
 @pytest.fixture(scope="module")

@@ -17,11 +17,8 @@ from mope.uncertainty.model import median_filter, to_cells
 
 
 @pytest.fixture(autouse=True)
-def _threads():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+def _one_thread(one_thread):
+    """Seeded trainings here repeat bit for bit at one thread."""
 
 
 def _image(h=48, w=64, seed=0) -> torch.Tensor:
