@@ -58,6 +58,9 @@ def main(argv=None) -> int:
     ap.add_argument("--depth-model-kind", choices=["relative", "metric"], default="relative")
     ap.add_argument("--warmup-frames", type=int, default=8,
                     help="untimed run of each config on this many frames first (0: none)")
+    ap.add_argument("--rgbd-scenarios", nargs="*", default=None,
+                    help="run mope RGB-D only on these scenarios (default: all; the targets need "
+                         "it on static only, and benchmarks/slam.py runs it on the others)")
     ap.add_argument("--keep-finished", action="store_true",
                     help="reuse a run folder that holds a completed run of the same data and "
                          "config instead of running it again (an interrupted sweep goes on)")
@@ -129,6 +132,8 @@ def run_one(a, scenario: str, seed: int, overrides: dict, warm: bool = False) ->
 
     data = sequence(a, scenario, seed)
     cfgs = configs(a, data, overrides)
+    if a.rgbd_scenarios is not None and scenario not in a.rgbd_scenarios:
+        del cfgs["mope-rgbd"]
     if warm and a.warmup_frames > 0:
         # one warm-up folder per sequence: two processes on other scenarios may share --out
         warm_up(data, a.out / "_warmup" / data.name, list(cfgs.values()), a.warmup_frames,
@@ -163,7 +168,7 @@ def table(results: dict) -> str:
             f"{'ms/frame':>9} {'depth ms':>9} {'Gaussians':>9}")
     lines = [head, "-" * len(head)]
     for key, runs in results.items():
-        for name in RUNS:
+        for name in (n for n in RUNS if n in runs):
             r = runs[name]
             lines.append(f"{key + ' ' + name:<34} {_f(r['ate_sim3_m'], 100):>11} "
                          f"{_f(r['scale_drift'], 100, 1) + ' %':>11} "
@@ -197,7 +202,7 @@ def summary_table(summary: dict) -> str:
             f"{'ms/frame':>9} {'depth ms':>9}")
     lines = [head, "-" * len(head)]
     for scenario, runs in summary.items():
-        for name in RUNS:
+        for name in (n for n in RUNS if n in runs):
             d = runs[name]
             lines.append(f"{scenario + ' ' + name:<34} {_f(d['ate_sim3_m']['mean'], 100):>11} "
                          f"{_f(d['scale_drift']['mean'], 100, 1) + ' %':>11} "
@@ -273,14 +278,16 @@ def figure(summary: dict, results: dict, path: Path, subtitle: str) -> None:
     w = 0.8 / len(RUNS)
     for ax, (k, scale, label) in zip(axes, panels):
         for j, name in enumerate(RUNS):
-            means = [summary[sc][name][k]["mean"] for sc in scenarios]
+            none = {"mean": None, "values": []}  # a run left out (--rgbd-scenarios)
+            means = [summary[sc].get(name, {}).get(k, none)["mean"] for sc in scenarios]
             pos = x + (j - (len(RUNS) - 1) / 2) * w
             ax.bar(pos, [np.nan if m is None else m * scale for m in means], w,
                    color=colors[name], alpha=0.8, label=name)
             for p, sc, m in zip(pos, scenarios, means):
-                vals = [v * scale for v in summary[sc][name][k]["values"] if v is not None]
+                vals = [v * scale for v in summary[sc].get(name, {}).get(k, none)["values"]
+                        if v is not None]
                 ax.plot([p] * len(vals), vals, "k.", ms=4)
-                if m is None:  # e.g. ghost PSNR of a scene without people
+                if m is None and name in summary[sc]:  # e.g. ghost PSNR without people
                     ax.text(p, 0, "n/a", ha="center", va="bottom", fontsize=7, rotation=90)
         if k == "scale_drift":
             ax.axhline(5.0, color="k", ls="--", lw=1, label="target mope-mono <= 5 %")
@@ -299,5 +306,16 @@ def figure(summary: dict, results: dict, path: Path, subtitle: str) -> None:
     plt.close(fig)
 
 
+def cli() -> int:
+    """main() with the user's mistakes (bad data, config value, path) as one line, exit 2."""
+    from mope.errors import describe, user_errors
+
+    try:
+        return main()
+    except user_errors() as e:
+        print(f"benchmarks/mono.py: {describe(e)}", file=sys.stderr)
+        return 2
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(cli())

@@ -254,5 +254,16 @@ def summary_table(summary: dict) -> str:
     return "\n".join(lines)
 
 
+def cli() -> int:
+    """main() with the user's mistakes (bad data, config value, path) as one line, exit 2."""
+    from mope.errors import describe, user_errors
+
+    try:
+        return main()
+    except user_errors() as e:
+        print(f"benchmarks/slam.py: {describe(e)}", file=sys.stderr)
+        return 2
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(cli())
