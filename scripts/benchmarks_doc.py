@@ -3,14 +3,16 @@
     python scripts/benchmarks_doc.py           # rewrite the generated section
     python scripts/benchmarks_doc.py --check   # exit 1 when the section is out of date
 
-Three kinds of file. What ``python benchmarks/slam.py ... --json docs/benchmarks/NAME.json``
+Four kinds of file. What ``python benchmarks/slam.py ... --json docs/benchmarks/NAME.json``
 writes: one seed ``{scenario: {method: {"metrics", "timing", "runs"}}}``, or several seeds
 ``{"seeds": {seed: {...}}, "summary": {scenario: {...}}}`` (``benchmarks.slam.summarize``); each
 becomes a table under its name. What ``python benchmarks/memory.py ... --json`` writes
 (``{"memory": {"command", "date", ..., "runs": {frames: {...}}}}``, optionally with
 ``"keyframe_storage_effect": {"command", "date", "runs": [...]}``, the ATE and PSNR of runs with
-each ``keyframes.storage``): its command and date and a table of its runs, under its name. And
-earlier measurements whose run left no JSON, transcribed with the values as they were recorded:
+each ``keyframes.storage``): its command and date and a table of its runs, under its name. What
+``python benchmarks/mono.py ... --json`` writes (``{"command"?, "results", "summary",
+"targets"}``): the means over the seeds per scenario and run, and its targets. And earlier
+measurements whose run left no JSON, transcribed with the values as they were recorded:
 ``{"earlier_measurement": {"what", "command", "date", "results": [{"quantity", "value",
 "decimals", "unit"}], "note"?}}``; together they become one table, "Earlier measurements".
 All of it goes between the ``<!-- generated:begin -->`` and
@@ -97,6 +99,27 @@ def _memory(doc: dict) -> list[str]:
     return rows
 
 
+def _mono(doc: dict) -> list[str]:
+    """What ``benchmarks/mono.py --json`` writes: the means over the seeds per scenario and run,
+    then its targets with their verdicts."""
+    rows = ([f"`{doc['command']}`", ""] if doc.get("command") else []) + [
+        "| scenario | run | seeds | ATE Sim(3) cm | scale drift % | ghost PSNR dB | ms/frame | "
+        "depth ms/frame |", "|---" * 8 + "|"]
+    for sc, runs in doc["summary"].items():
+        for name, d in runs.items():
+            rows.append(f"| {sc} | {name} | {d['ate_sim3_m']['n']} | "
+                        f"{_f(d['ate_sim3_m']['mean'], 100)} | "
+                        f"{_f(d['scale_drift']['mean'], 100, 1)} | "
+                        f"{_f(d['ghost_psnr_db']['mean'])} | {_f(d['ms_per_frame']['mean'], 1, 0)} | "
+                        f"{_f(d['depth_ms_per_frame']['mean'], 1, 1)} |")
+    rows += ["", "| target | scenario | measured | met |", "|---|---|---|---|"]
+    for t in doc["targets"]:
+        v = "n/a" if t["value"] is None else f"{t['value']:.2f} {t['unit']}"
+        rows.append(f"| {t['target']} | {t['scenario']} | {v} | "
+                    f"{ {True: 'yes', False: 'no', None: 'n/a'}[t['passed']] } |")
+    return rows
+
+
 def _earlier(docs: list[tuple[Path, dict]]) -> list[str]:
     rows = ["| what | command | measured | result |", "|---|---|---|---|"]
     for path, doc in docs:
@@ -126,6 +149,8 @@ def render(files: list[Path]) -> str:
                 continue
             if isinstance(doc, dict) and "memory" in doc:
                 rows = _memory(doc)
+            elif isinstance(doc, dict) and "targets" in doc and "results" in doc:
+                rows = _mono(doc)
             elif "summary" in doc and "seeds" in doc:
                 rows = _seeds(doc)
             else:

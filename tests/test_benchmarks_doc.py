@@ -182,3 +182,23 @@ def test_the_earlier_measurements_say_what_they_are():
         e = json.loads(f.read_text())["earlier_measurement"]
         assert e["date"] and e["command"].startswith("python benchmarks/")
         assert e["source"] and e["still_describes"]
+
+
+def test_mono_table_and_targets(tmp_path):
+    bd = _script()
+
+    def m(mean, n=3):
+        return {"mean": mean, "n": n, "values": [mean] * n}
+
+    run = {"ate_sim3_m": m(0.006), "scale_drift": m(0.034), "ghost_psnr_db": m(None, 0),
+           "ms_per_frame": m(575.4), "depth_ms_per_frame": m(22.25)}
+    f = tmp_path / "mono_x.json"
+    f.write_text(json.dumps({"command": "python benchmarks/mono.py", "results": {},
+                             "summary": {"static": {"mope-mono": run}},
+                             "targets": [{"target": "ATE mope-mono / mope RGB-D <= 2",
+                                          "scenario": "static", "value": 2.04, "limit": 2.0,
+                                          "unit": "x", "passed": False}]}))
+    lines = bd.render([f]).splitlines()
+    assert lines[0] == "### mono_x" and lines[2] == "`python benchmarks/mono.py`"
+    assert "| static | mope-mono | 3 | 0.60 | 3.4 | n/a | 575 | 22.2 |" in lines
+    assert "| ATE mope-mono / mope RGB-D <= 2 | static | 2.04 x | no |" in lines
