@@ -10,7 +10,11 @@ frame it then reports, in mm from the true position:
 
 ``from_gt`` far from zero means the alignment's optimum itself lies off the truth (the map's
 rendering, the resolution, the residual model), not its convergence; ``tracked`` ~ ``from_gt``
-means starting closer would not help. docs/decisions.md has the measurements.
+means starting closer would not help. It also prints where ``from_gt`` lies: its mean offset in
+the camera's axes and along the direction of motion (negative: behind the truth), and the shift
+of the map rendered at the true pose against the frame (OpenCV's ECC alignment, pixels at
+tracking resolution), which tells an offset of the map's image from one of the alignment.
+docs/decisions.md has the measurements.
 
     python scripts/tracking_bias.py DATA [--frames 60] [--set mapping.resolution_scale=0.75 ...]
 
@@ -32,6 +36,7 @@ def main(argv=None) -> int:
     from mope.slam.config import parse_overrides, preset_config
     from mope.slam.gaussians import render_map
     from mope.slam.system import System, _resize
+    from mope.slam.tracker import to_gray
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("data", type=Path)
@@ -66,8 +71,14 @@ def main(argv=None) -> int:
             def mm(pose):
                 d = torch.linalg.inv(g) @ pose.detach().cpu().to(torch.float64)
                 return 1000 * float(d[:3, 3].norm())
+            # from_gt's offset in the true camera's axes and along the true motion
+            off_w = from_gt.pose_c2w.detach().cpu().to(torch.float64)[:3, 3] - g[:3, 3]
+            v = g[:3, 3] - truth[self._index - 1][:3, 3]
+            along = float(off_w @ v) / max(float(v.norm()), 1e-12)
+            shift = _image_shift(to_gray(s.rgb_t), r)
             rows.append((self._index, mm(s.pose_pred), mm(s.track.pose_c2w),
-                         mm(from_gt.pose_c2w)))
+                         mm(from_gt.pose_c2w), *(1000 * (g[:3, :3].T @ off_w)).tolist(),
+                         1000 * along, *shift))
 
     system = TruthKeyframes(cfg, seq.intrinsics)
     try:
@@ -83,7 +94,36 @@ def main(argv=None) -> int:
     print(f"  mean {r[:, 1].mean():.2f} / {r[:, 2].mean():.2f} / {r[:, 3].mean():.2f}"
           f"   median {np.median(r[:, 1]):.2f} / {np.median(r[:, 2]):.2f} / "
           f"{np.median(r[:, 3]):.2f}")
+    x, y, z = r[:, 4:7].mean(0)
+    print(f"from_gt's mean offset, mm: camera x {x:+.2f}  y {y:+.2f}  z {z:+.2f}; "
+          f"along the motion {r[:, 7].mean():+.2f}")
+    n = len(r)
+    thirds = [r[i * n // 3:(i + 1) * n // 3, 8] for i in range(3)]
+    print(f"map at the true pose against the frame, px: x {np.nanmean(r[:, 8]):+.3f} "
+          f"y {np.nanmean(r[:, 9]):+.3f} (x by thirds of the frames: "
+          + " / ".join(f"{np.nanmean(t):+.3f}" for t in thirds) + ")")
     return 0
+
+
+def _image_shift(gray, render) -> tuple[float, float]:
+    """Translation (x, y) in pixels by which the render's image content sits from the frame's
+    gray (H,W): OpenCV's ECC alignment with a translation-only model (iterative, sub-pixel;
+    phase correlation's peak centroid overstates shifts below a pixel)."""
+    import cv2
+    import numpy as np
+
+    from mope.slam.tracker import to_gray
+
+    a = render.alpha.detach().clamp_min(1e-3)[..., None]
+    rg = to_gray((render.color.detach() / a).clamp(0, 1)).cpu().numpy().astype(np.float32)
+    fg = gray.detach().cpu().numpy().astype(np.float32)
+    warp = np.eye(2, 3, dtype=np.float32)
+    crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-6)
+    try:
+        _, warp = cv2.findTransformECC(fg, rg, warp, cv2.MOTION_TRANSLATION, crit, None, 1)
+    except cv2.error:  # no convergence (a blank render): no shift to report
+        return float("nan"), float("nan")
+    return float(warp[0, 2]), float(warp[1, 2])
 
 
 if __name__ == "__main__":

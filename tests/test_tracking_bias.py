@@ -1,0 +1,43 @@
+"""scripts/tracking_bias.py: the image shift it reports has the sign and size of a known shift."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _script():
+    spec = importlib.util.spec_from_file_location("tracking_bias", ROOT / "scripts" /
+                                                  "tracking_bias.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.parametrize("dx, dy", [(0.3, 0.0), (-0.25, 0.15)])
+def test_image_shift_recovers_a_known_subpixel_translation(dx, dy):
+    rng = np.random.default_rng(0)
+    # a smooth periodic random texture, shifted exactly by a Fourier phase ramp (an
+    # interpolating warp such as cv2.warpAffine rounds positions to 1/32 pixel)
+    H, W = 160, 200
+    fy, fx = np.fft.fftfreq(H)[:, None], np.fft.fftfreq(W)[None, :]
+    spectrum = np.fft.fft2(rng.random((H, W))) * np.exp(-8 * np.pi ** 2 * (fx ** 2 + fy ** 2))
+    big = np.real(np.fft.ifft2(spectrum))
+    moved = np.real(np.fft.ifft2(spectrum * np.exp(-2j * np.pi * (fx * dx + fy * dy))))
+    lo, hi = big.min(), big.max()
+    # both cropped from the interior, so the wrap-around does not enter
+    img = ((big - lo) / (hi - lo))[20:140, 20:180].astype(np.float32)
+    moved = ((moved - lo) / (hi - lo))[20:140, 20:180].astype(np.float32)
+    gray = torch.from_numpy(img)
+    rgb = torch.from_numpy(np.repeat(moved[..., None], 3, axis=2))
+    # a render with alpha 0.5 everywhere: the script un-premultiplies its colour first
+    render = SimpleNamespace(color=0.5 * rgb, alpha=torch.full((120, 160), 0.5))
+    sx, sy = _script()._image_shift(gray, render)
+    assert sx == pytest.approx(dx, abs=0.02) and sy == pytest.approx(dy, abs=0.02)
