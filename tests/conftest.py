@@ -1,9 +1,25 @@
 """Shared fixtures."""
 
+import importlib.util
 import signal
+from pathlib import Path
 
 import pytest
 import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture
+def load_script():
+    """A loader of the files under scripts/ as modules: ``load_script("benchmarks_doc")``
+    (scripts/ is not a package; each script is run by path)."""
+    def load(name: str):
+        spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / f"{name}.py")
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+        return mod
+    return load
 
 
 @pytest.fixture

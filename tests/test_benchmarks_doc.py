@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import re
 from pathlib import Path
@@ -12,16 +11,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _script():
-    spec = importlib.util.spec_from_file_location("benchmarks_doc", ROOT / "scripts" /
-                                                  "benchmarks_doc.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def test_generated_section_matches_its_json():
-    bd = _script()
+def test_generated_section_matches_its_json(load_script):
+    bd = load_script("benchmarks_doc")
     files = sorted((ROOT / "docs" / "benchmarks").glob("*.json"))
     assert files, "docs/benchmarks/ holds no benchmark JSON"
     text = (ROOT / "docs" / "benchmarks.md").read_text()
@@ -36,8 +27,8 @@ def _run(ate_m, ghost, gauss, ms):
             "timing": {"ms_per_frame": {"total": ms}, "peak_rss_mb": 700.4}, "runs": []}
 
 
-def test_one_seed_table(tmp_path):
-    bd = _script()
+def test_one_seed_table(tmp_path, load_script):
+    bd = load_script("benchmarks_doc")
     f = tmp_path / "one.json"
     f.write_text(json.dumps({"linger": {"mope": _run(0.0021, 20.5, 1000, 250.0),
                                         "memoryless": _run(0.0030, None, 1200, 500.0)}}))
@@ -47,8 +38,8 @@ def test_one_seed_table(tmp_path):
     assert lines[5] == "| linger | memoryless | 0.30 | n/a | 21.00 | 1200 | 500 | 2.00 | 700 |"
 
 
-def test_seeds_table_and_section_replacement(tmp_path):
-    bd = _script()
+def test_seeds_table_and_section_replacement(tmp_path, load_script):
+    bd = load_script("benchmarks_doc")
     f = tmp_path / "many.json"
     f.write_text(json.dumps({"seeds": {"0": {}, "1": {}}, "summary": {"stop_and_go": {
         "seeds": [0, 1], "ate_cm": {"mope": 0.22, "memoryless": 0.26}, "ate_ratio": 0.8461,
@@ -67,8 +58,8 @@ def test_seeds_table_and_section_replacement(tmp_path):
         bd.render([bad])
 
 
-def test_memory_table(tmp_path):
-    bd = _script()
+def test_memory_table(tmp_path, load_script):
+    bd = load_script("benchmarks_doc")
     run = {"frames": 1000, "keyframes": 140, "gaussians": 91234, "peak_rss_mb": 1234.4,
            "peak_rss_eval_mb": 1240.6, "map_mb": 4.873, "keyframes_mb": 262.5,
            "keyframe_storage": "float32", "rest_slope_mb_per_100": -0.04, "state_mb": 267.4,
@@ -108,8 +99,8 @@ def test_memory_table(tmp_path):
         bd.render([f])
 
 
-def test_seeds_table_has_the_peers_columns(tmp_path):
-    bd = _script()
+def test_seeds_table_has_the_peers_columns(tmp_path, load_script):
+    bd = load_script("benchmarks_doc")
     f = tmp_path / "peers.json"
     base = {"seeds": [0], "ate_cm": {"mope": 0.4, "memoryless": 0.5}, "ate_ratio": 0.8,
             "ate_ratio_per_seed": [0.8], "ghost_diff_db": None, "gaussians_ratio": 0.9,
@@ -123,8 +114,8 @@ def test_seeds_table_has_the_peers_columns(tmp_path):
     assert lines[5].endswith("| 2.00 | n/a | n/a |")  # a scenario without peers says so
 
 
-def test_a_hand_edit_of_a_generated_table_fails_the_check(tmp_path, monkeypatch):
-    bd = _script()
+def test_a_hand_edit_of_a_generated_table_fails_the_check(tmp_path, monkeypatch, load_script):
+    bd = load_script("benchmarks_doc")
     text = (ROOT / "docs" / "benchmarks.md").read_text()
     block = text[text.index(bd.BEGIN):text.index(bd.END)]
     rows = [ln for ln in block.splitlines()
@@ -142,8 +133,8 @@ def test_a_hand_edit_of_a_generated_table_fails_the_check(tmp_path, monkeypatch)
         assert bd.main([]) == 0 and doc.read_text() == text  # the script writes it back
 
 
-def test_the_page_has_no_hand_kept_table():
-    bd = _script()
+def test_the_page_has_no_hand_kept_table(load_script):
+    bd = load_script("benchmarks_doc")
     text = (ROOT / "docs" / "benchmarks.md").read_text()
     outside = text[:text.index(bd.BEGIN)] + text[text.index(bd.END):]
     assert not [ln for ln in outside.splitlines() if ln.lstrip().startswith("|")], \
@@ -156,8 +147,8 @@ def _earlier(results, note=None):
     return {"earlier_measurement": e if note is None else {**e, "note": note}}
 
 
-def test_earlier_measurements_keep_their_recorded_decimals(tmp_path):
-    bd = _script()
+def test_earlier_measurements_keep_their_recorded_decimals(tmp_path, load_script):
+    bd = load_script("benchmarks_doc")
     (tmp_path / "b.json").write_text(json.dumps(_earlier(
         [{"quantity": "forward", "value": 54.0, "decimals": 1, "unit": "ms"},
          {"quantity": "backward", "value": 0.97, "decimals": 3, "unit": "ms"}], note="2 threads")))
@@ -184,8 +175,8 @@ def test_the_earlier_measurements_say_what_they_are():
         assert e["source"] and e["still_describes"]
 
 
-def test_mono_table_and_targets(tmp_path):
-    bd = _script()
+def test_mono_table_and_targets(tmp_path, load_script):
+    bd = load_script("benchmarks_doc")
 
     def m(mean, n=3):
         return {"mean": mean, "n": n, "values": [mean] * n}

@@ -2,27 +2,14 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _script():
-    spec = importlib.util.spec_from_file_location("tracking_bias", ROOT / "scripts" /
-                                                  "tracking_bias.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 @pytest.mark.parametrize("dx, dy", [(0.3, 0.0), (-0.25, 0.15)])
-def test_image_shift_recovers_a_known_subpixel_translation(dx, dy):
+def test_image_shift_recovers_a_known_subpixel_translation(dx, dy, load_script):
     rng = np.random.default_rng(0)
     # a smooth periodic random texture, shifted exactly by a Fourier phase ramp (an
     # interpolating warp such as cv2.warpAffine rounds positions to 1/32 pixel)
@@ -39,5 +26,5 @@ def test_image_shift_recovers_a_known_subpixel_translation(dx, dy):
     rgb = torch.from_numpy(np.repeat(moved[..., None], 3, axis=2))
     # a render with alpha 0.5 everywhere: the script un-premultiplies its colour first
     render = SimpleNamespace(color=0.5 * rgb, alpha=torch.full((120, 160), 0.5))
-    sx, sy = _script()._image_shift(gray, render)
+    sx, sy = load_script("tracking_bias")._image_shift(gray, render)
     assert sx == pytest.approx(dx, abs=0.02) and sy == pytest.approx(dy, abs=0.02)
