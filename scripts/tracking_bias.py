@@ -75,7 +75,7 @@ def main(argv=None) -> int:
             off_w = from_gt.pose_c2w.detach().cpu().to(torch.float64)[:3, 3] - g[:3, 3]
             v = g[:3, 3] - truth[self._index - 1][:3, 3]
             along = float(off_w @ v) / max(float(v.norm()), 1e-12)
-            shift = _image_shift(to_gray(s.rgb_t), r)
+            shift = _image_shift(to_gray(s.rgb_t), r, cfg.tracking.alpha_valid)
             rows.append((self._index, mm(s.pose_pred), mm(s.track.pose_c2w),
                          mm(from_gt.pose_c2w), *(1000 * (g[:3, :3].T @ off_w)).tolist(),
                          1000 * along, *shift))
@@ -105,10 +105,12 @@ def main(argv=None) -> int:
     return 0
 
 
-def _image_shift(gray, render) -> tuple[float, float]:
+def _image_shift(gray, render, alpha_min: float) -> tuple[float, float]:
     """Translation (x, y) in pixels by which the render's image content sits from the frame's
     gray (H,W): OpenCV's ECC alignment with a translation-only model (iterative, sub-pixel;
-    phase correlation's peak centroid overstates shifts below a pixel)."""
+    phase correlation's peak centroid overstates shifts below a pixel), over the render's pixels
+    more opaque than ``alpha_min`` (the tracker's own validity rule: an un-mapped border, whose
+    un-premultiplied colour is noise, would otherwise pull the shift)."""
     import cv2
     import numpy as np
 
@@ -117,10 +119,13 @@ def _image_shift(gray, render) -> tuple[float, float]:
     a = render.alpha.detach().clamp_min(1e-3)[..., None]
     rg = to_gray((render.color.detach() / a).clamp(0, 1)).cpu().numpy().astype(np.float32)
     fg = gray.detach().cpu().numpy().astype(np.float32)
+    # eroded, as the tracker erodes its own: the image gradients at the mask's edge see the noise
+    mask = cv2.erode((render.alpha.detach() > alpha_min).cpu().numpy().astype(np.uint8),
+                     np.ones((5, 5), np.uint8))
     warp = np.eye(2, 3, dtype=np.float32)
     crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-6)
     try:
-        _, warp = cv2.findTransformECC(fg, rg, warp, cv2.MOTION_TRANSLATION, crit, None, 1)
+        _, warp = cv2.findTransformECC(fg, rg, warp, cv2.MOTION_TRANSLATION, crit, mask, 1)
     except cv2.error:  # no convergence (a blank render): no shift to report
         return float("nan"), float("nan")
     return float(warp[0, 2]), float(warp[1, 2])

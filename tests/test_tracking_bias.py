@@ -24,7 +24,12 @@ def test_image_shift_recovers_a_known_subpixel_translation(dx, dy, load_script):
     moved = ((moved - lo) / (hi - lo))[20:140, 20:180].astype(np.float32)
     gray = torch.from_numpy(img)
     rgb = torch.from_numpy(np.repeat(moved[..., None], 3, axis=2))
-    # a render with alpha 0.5 everywhere: the script un-premultiplies its colour first
-    render = SimpleNamespace(color=0.5 * rgb, alpha=torch.full((120, 160), 0.5))
-    sx, sy = load_script("tracking_bias")._image_shift(gray, render)
+    # a render with alpha 0.5 (the script un-premultiplies its colour first), and an un-mapped
+    # strip on the left: alpha 0.001 over noise, which the opacity rule must leave out
+    alpha = torch.full((120, 160), 0.5)
+    alpha[:, :30] = 1e-3
+    color = alpha[..., None] * rgb
+    color[:, :30] = 1e-3 * torch.from_numpy(rng.random((120, 30, 3)).astype(np.float32))
+    render = SimpleNamespace(color=color, alpha=alpha)
+    sx, sy = load_script("tracking_bias")._image_shift(gray, render, 0.4)
     assert sx == pytest.approx(dx, abs=0.02) and sy == pytest.approx(dy, abs=0.02)
