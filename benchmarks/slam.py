@@ -12,7 +12,9 @@ cores are, e.g. ~2x on 2 saturated cores, where any work a method adds costs wal
 the filter's share of the frame time (target <= 2 %), and peak RSS. Below the two methods, the
 classical peers on the same frames (``--peers``, default OpenCV FastICP and RgbdICP, chained frame
 to frame, no map): each unmasked and with the ground-truth person masks (``+gt``, an oracle
-bound of perfect dynamic segmentation), with their ATE. With ``--repeat R`` each
+bound of perfect dynamic segmentation), with their ATE. With ``--oracle`` mope also runs with
+the ground-truth person masks as its person prior (``mope+gt``: the posterior's oracle bound,
+what perfect segmentation would give the same tracker and mapper). With ``--repeat R`` each
 method runs R times, in alternating order (A B, B A, ...) so that a slow drift of the machine
 falls on both, and every number is the mean over the runs (``runs`` in the JSON holds each).
 
@@ -55,6 +57,9 @@ def main(argv=None) -> int:
     ap.add_argument("--peers", nargs="*", default=["fasticp", "rgbd"],
                     help="OpenCV odometry variants run on the same frames, unmasked and with the "
                          "ground-truth person masks (none: --peers with no value)")
+    ap.add_argument("--oracle", action="store_true",
+                    help="also run mope with the ground-truth person masks as its person prior "
+                         "(mope+gt, an oracle bound of the posterior)")
     ap.add_argument("--synth", nargs="*", default=[], metavar="KEY=VALUE",
                     help="generator settings (SynthConfig fields, JSON values), e.g. "
                          "realism_preset=none")
@@ -103,14 +108,16 @@ def run_seed(a, seed: int, overrides: dict, runs_dir: Path, warm: bool) -> dict:
             generate(SynthConfig(out=data, scenario=sc, frames=a.frames, width=a.width,
                                  height=a.height, seed=seed, overwrite=True,
                                  progress=not a.no_progress, **synth))
+        configs = {m: preset_config(m, overrides) for m in a.methods}
+        if a.oracle:
+            configs[ORACLE] = preset_config("mope", {**overrides, **oracle_overrides(data)})
         if warm and a.warmup_frames > 0 and not results:  # the methods run one after the other
-            warm_up(data, a.out / "_warmup" / data.name,
-                    [preset_config(m, overrides) for m in a.methods],
+            warm_up(data, a.out / "_warmup" / data.name, list(configs.values()),
                     a.warmup_frames, overwrite=True)
-        runs: dict = {m: [] for m in a.methods}
+        runs: dict = {m: [] for m in configs}
         for rep in range(max(1, a.repeat)):
-            for method in (a.methods if rep % 2 == 0 else a.methods[::-1]):
-                cfg = preset_config(method, overrides)
+            for method in (list(configs) if rep % 2 == 0 else list(configs)[::-1]):
+                cfg = configs[method]
                 out = runs_dir / (f"{sc}_{method}" if a.repeat <= 1 else f"{sc}_{method}_r{rep}")
                 # overwrite: the script owns these folders (a rerun replaces its runs)
                 r = ((finished_run(data, out, cfg) if a.keep_finished else None)
@@ -121,6 +128,16 @@ def run_seed(a, seed: int, overrides: dict, runs_dir: Path, warm: bool) -> dict:
             for gt in (False, True):
                 results[sc][peer_name(variant, gt)] = run_peer(data, runs_dir, sc, variant, gt)
     return results
+
+
+ORACLE = "mope+gt"
+
+
+def oracle_overrides(data: Path) -> dict:
+    """mope's settings for the oracle row: the sequence's ground-truth person masks (its mask/
+    folder) as the person prior, counted from the first frame (no motion history needed)."""
+    return {"semantic.kind": "folder", "semantic.folder": str((data / "mask").resolve()),
+            "permanence.semantic_needs_motion": False}
 
 
 def peer_name(variant: str, gt_masks: bool) -> str:
@@ -230,12 +247,28 @@ def summarize(by_seed: dict) -> dict:
                                     for p in per),
             "time_ratio": mean(x / y for x, y in total),
             "mope_fps": mean(1000 / x for x, _ in total),
+            "oracle": _oracle_summary(per),
             "peers_ate_cm": {name: mean(p[name]["metrics"]["ate_rmse_m"] * 100 for p in per)
                              for name in per[0] if name.startswith("cv-")
                              and all(p.get(name, {}).get("metrics", {}).get("ate_rmse_m")
                                      is not None for p in per)},
         }
     return out
+
+
+def _oracle_summary(per: list) -> dict | None:
+    """The oracle row over the seeds (when every seed ran it): mean ATE (cm), its ratio to
+    memoryless's mean, and the mean ghost difference to memoryless (dB, None without ghosts)."""
+    from statistics import mean
+
+    if not all(ORACLE in p for p in per):
+        return None
+    ate = mean(p[ORACLE]["metrics"]["ate_rmse_m"] * 100 for p in per)
+    base = mean(p["memoryless"]["metrics"]["ate_rmse_m"] * 100 for p in per)
+    diffs = [p[ORACLE]["metrics"].get("ghost_psnr_db") - p["memoryless"]["metrics"]["ghost_psnr_db"]
+             for p in per if p[ORACLE]["metrics"].get("ghost_psnr_db") is not None
+             and p["memoryless"]["metrics"].get("ghost_psnr_db") is not None]
+    return {"ate_cm": ate, "ate_ratio": ate / base, "ghost_diff_db": mean(diffs) if diffs else None}
 
 
 def summary_table(summary: dict) -> str:
@@ -250,8 +283,17 @@ def summary_table(summary: dict) -> str:
             f"{'n/a' if g is None else f'{g[0]:+.2f} +- {g[1]:.2f} dB'}  Gaussians ratio "
             f"{s['gaussians_ratio']:.2f}  time ratio {s['time_ratio']:.2f}  mope fps "
             f"{s['mope_fps']:.2f}"
+            + _oracle_text(s.get("oracle"))
             + "".join(f"  {k} {v:.2f}" for k, v in s.get("peers_ate_cm", {}).items()))
     return "\n".join(lines)
+
+
+def _oracle_text(o: dict | None) -> str:
+    if not o:
+        return ""
+    g = o["ghost_diff_db"]
+    return (f"  {ORACLE} ATE {o['ate_cm']:.2f} (ratio {o['ate_ratio']:.2f}, ghost diff "
+            f"{'n/a' if g is None else f'{g:+.2f} dB'})")
 
 
 def cli() -> int:

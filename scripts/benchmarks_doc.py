@@ -54,17 +54,25 @@ def _seeds(doc: dict) -> list[str]:
     summary = doc["summary"]
     # the classical peers on the same frames (OpenCV odometry; "+gt": ground-truth person masks)
     peers = sorted({k for s in summary.values() for k in s.get("peers_ate_cm", {})})
+    # mope with the ground-truth person masks as its prior (benchmarks/slam.py --oracle)
+    oracle = any(s.get("oracle") for s in summary.values())
+    oracle_head = " mope+gt ATE cm | mope+gt / memoryless | mope+gt ghost diff dB |"
     rows = ["| scenario | seeds | ATE mope cm | ATE memoryless cm | ATE ratio | per-seed ratios | "
             "ghost diff dB | Gaussians ratio | time ratio | mope frames/s |"
-            + "".join(f" {p} ATE cm |" for p in peers),
-            "|---|---|---|---|---|---|---|---|---|---|" + "---|" * len(peers)]
+            + (oracle_head if oracle else "") + "".join(f" {p} ATE cm |" for p in peers),
+            "|---|---|---|---|---|---|---|---|---|---|" + "---|" * (3 * oracle + len(peers))]
     for sc, s in summary.items():
         g = s.get("ghost_diff_db")
+        o = s.get("oracle") or {}
+        og = o.get("ghost_diff_db")
         rows.append(f"| {sc} | {len(s['seeds'])} | {_f(s['ate_cm']['mope'])} | "
                     f"{_f(s['ate_cm']['memoryless'])} | {_f(s['ate_ratio'])} | "
                     f"{' '.join(_f(x) for x in s['ate_ratio_per_seed'])} | "
                     f"{'n/a' if g is None else f'{g[0]:+.2f} ± {g[1]:.2f}'} | "
                     f"{_f(s['gaussians_ratio'])} | {_f(s['time_ratio'])} | {_f(s['mope_fps'])} |"
+                    + (f" {_f(o.get('ate_cm'))} | {_f(o.get('ate_ratio'))} | "
+                       f"{'n/a' if og is None else f'{og:+.2f}'} |"
+                       if oracle else "")
                     + "".join(f" {_f(s.get('peers_ate_cm', {}).get(p))} |" for p in peers))
     return rows
 

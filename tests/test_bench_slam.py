@@ -65,3 +65,30 @@ def test_peers_are_summarised_and_tabled_beside_the_methods(slam_bench):
     rows = slam_bench.table(by_seed[0]).splitlines()
     peer_rows = [r for r in rows if "cv-fasticp" in r]
     assert len(peer_rows) == 2 and all("1.00" in r for r in peer_rows)  # 0.01 m = 1.00 cm
+
+
+def test_the_oracle_row_is_summarised_against_memoryless(slam_bench):
+    oracle = slam_bench.ORACLE
+    by_seed = {
+        0: {"linger": {"mope": _run(0.003, 25.0, 90, 100.0), "memoryless": _run(0.004, 24.0, 100, 100.0),
+                       oracle: _run(0.002, 26.0, 90, 100.0)}},
+        1: {"linger": {"mope": _run(0.003, 25.0, 90, 100.0), "memoryless": _run(0.006, 23.0, 100, 100.0),
+                       oracle: _run(0.004, 23.5, 90, 100.0)}},
+    }
+    o = slam_bench.summarize(by_seed)["linger"]["oracle"]
+    assert o["ate_cm"] == pytest.approx(0.3) and o["ate_ratio"] == pytest.approx(0.6)  # 0.3 / 0.5
+    assert o["ghost_diff_db"] == pytest.approx(1.25)  # mean of +2.0 and +0.5
+    text = slam_bench.summary_table(slam_bench.summarize(by_seed))
+    assert f"{oracle} ATE 0.30 (ratio 0.60, ghost diff +1.25 dB)" in text
+    del by_seed[1]["linger"][oracle]  # a seed without it: no oracle summary
+    assert slam_bench.summarize(by_seed)["linger"]["oracle"] is None
+    assert oracle not in slam_bench.summary_table(slam_bench.summarize(by_seed))
+
+
+def test_the_oracle_config_reads_the_sequence_masks_from_the_first_frame(slam_bench, tmp_path):
+    from mope.slam.config import preset_config
+
+    cfg = preset_config("mope", slam_bench.oracle_overrides(tmp_path))
+    assert cfg.semantic.kind == "folder" and cfg.semantic.folder == str((tmp_path / "mask").resolve())
+    assert cfg.permanence.semantic_needs_motion is False
+    assert cfg.ablation.semantic_prior  # the prior the masks replace is on in mope's preset
