@@ -13,7 +13,9 @@ rendering, the resolution, the residual model), not its convergence; ``tracked``
 means starting closer would not help. It also prints where ``from_gt`` lies: its mean offset in
 the camera's axes and along the direction of motion (negative: behind the truth), and the shift
 of the map rendered at the true pose against the frame (OpenCV's ECC alignment, pixels at
-tracking resolution), which tells an offset of the map's image from one of the alignment.
+tracking resolution), which tells an offset of the map's image from one of the alignment, once
+for its colour and once for its depth (a colour offset without a depth offset: the map's texture
+has moved on its surface).
 docs/decisions.md has the measurements.
 
     python scripts/tracking_bias.py DATA [--frames 60] [--set mapping.resolution_scale=0.75 ...]
@@ -76,9 +78,10 @@ def main(argv=None) -> int:
             v = g[:3, 3] - truth[self._index - 1][:3, 3]
             along = float(off_w @ v) / max(float(v.norm()), 1e-12)
             shift = _image_shift(to_gray(s.rgb_t), r, cfg.tracking.alpha_valid)
+            dshift = _depth_shift(s.depth_t, r, cfg.tracking.alpha_valid)
             rows.append((self._index, mm(s.pose_pred), mm(s.track.pose_c2w),
                          mm(from_gt.pose_c2w), *(1000 * (g[:3, :3].T @ off_w)).tolist(),
-                         1000 * along, *shift))
+                         1000 * along, *shift, *dshift))
 
     system = TruthKeyframes(cfg, seq.intrinsics)
     try:
@@ -102,31 +105,46 @@ def main(argv=None) -> int:
     print(f"map at the true pose against the frame, px: x {np.nanmean(r[:, 8]):+.3f} "
           f"y {np.nanmean(r[:, 9]):+.3f} (x by thirds of the frames: "
           + " / ".join(f"{np.nanmean(t):+.3f}" for t in thirds) + ")")
+    print(f"its depth against the frame's, px: x {np.nanmean(r[:, 10]):+.3f} "
+          f"y {np.nanmean(r[:, 11]):+.3f}")
     return 0
 
 
 def _image_shift(gray, render, alpha_min: float) -> tuple[float, float]:
     """Translation (x, y) in pixels by which the render's image content sits from the frame's
-    gray (H,W): OpenCV's ECC alignment with a translation-only model (iterative, sub-pixel;
-    phase correlation's peak centroid overstates shifts below a pixel), over the render's pixels
-    more opaque than ``alpha_min`` (the tracker's own validity rule: an un-mapped border, whose
-    un-premultiplied colour is noise, would otherwise pull the shift)."""
-    import cv2
-    import numpy as np
-
+    gray (H,W), over the render's pixels more opaque than ``alpha_min`` (the tracker's own
+    validity rule: an un-mapped border, whose un-premultiplied colour is noise, would otherwise
+    pull the shift)."""
     from mope.slam.tracker import to_gray
 
     a = render.alpha.detach().clamp_min(1e-3)[..., None]
     rg = to_gray((render.color.detach() / a).clamp(0, 1)).cpu().numpy().astype(np.float32)
     fg = gray.detach().cpu().numpy().astype(np.float32)
+    return _ecc_shift(fg, rg, render.alpha.detach().cpu().numpy() > alpha_min)
+
+
+def _depth_shift(depth, render, alpha_min: float) -> tuple[float, float]:
+    """As ``_image_shift`` for the render's depth against the frame's depth (H,W), 0 = hole; the
+    frame's holes take the render's value, so they pull toward no shift."""
+    rd = render.depth.detach().cpu().numpy().astype(np.float32)
+    fd = depth.detach().cpu().numpy().astype(np.float32)
+    return _ecc_shift(np.where(fd > 0, fd, rd), rd, render.alpha.detach().cpu().numpy() > alpha_min)
+
+
+def _ecc_shift(template: np.ndarray, image: np.ndarray, valid: np.ndarray) -> tuple[float, float]:
+    """Translation (x, y) in pixels of ``image``'s content from ``template``'s (both (H,W)
+    float32) over ``image``'s ``valid`` pixels: OpenCV's ECC alignment with a translation-only
+    model (iterative, sub-pixel; phase correlation's peak centroid overstates shifts below a
+    pixel). NaN when it does not converge (a blank render)."""
+    import cv2
+
     # eroded, as the tracker erodes its own: the image gradients at the mask's edge see the noise
-    mask = cv2.erode((render.alpha.detach() > alpha_min).cpu().numpy().astype(np.uint8),
-                     np.ones((5, 5), np.uint8))
+    mask = cv2.erode(valid.astype(np.uint8), np.ones((5, 5), np.uint8))
     warp = np.eye(2, 3, dtype=np.float32)
     crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-6)
     try:
-        _, warp = cv2.findTransformECC(fg, rg, warp, cv2.MOTION_TRANSLATION, crit, mask, 1)
-    except cv2.error:  # no convergence (a blank render): no shift to report
+        _, warp = cv2.findTransformECC(template, image, warp, cv2.MOTION_TRANSLATION, crit, mask, 1)
+    except cv2.error:
         return float("nan"), float("nan")
     return float(warp[0, 2]), float(warp[1, 2])
 
