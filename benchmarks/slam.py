@@ -59,7 +59,8 @@ def main(argv=None) -> int:
                          "ground-truth person masks (none: --peers with no value)")
     ap.add_argument("--oracle", action="store_true",
                     help="also run mope with the ground-truth person masks as its person prior "
-                         "(mope+gt, an oracle bound of the posterior)")
+                         "(mope+gt, an oracle bound of the posterior; summarised against "
+                         "memoryless, so only with memoryless among --methods)")
     ap.add_argument("--synth", nargs="*", default=[], metavar="KEY=VALUE",
                     help="generator settings (SynthConfig fields, JSON values), e.g. "
                          "realism_preset=none")
@@ -73,6 +74,8 @@ def main(argv=None) -> int:
     # the system's settings also as mope run takes them (--mapping.iterations 10)
     argv, slam_flags = split_slam_flags(list(sys.argv[1:] if argv is None else argv))
     a = ap.parse_args(argv)
+    if a.oracle and "memoryless" not in a.methods:
+        ap.error("--oracle is summarised against memoryless: keep it among --methods")
     overrides = {**parse_overrides(a.set), **slam_flags}
     seeds = a.seeds if a.seeds else [a.seed]
     by_seed: dict = {}
@@ -93,8 +96,8 @@ def main(argv=None) -> int:
 
 
 def run_seed(a, seed: int, overrides: dict, runs_dir: Path, warm: bool) -> dict:
-    """Both methods on every scenario of one seed (data in ``a.out``, runs in ``runs_dir``) ->
-    {scenario: {method: mean + runs}}."""
+    """The methods (and with ``a.oracle`` mope+gt) on every scenario of one seed (data in
+    ``a.out``, runs in ``runs_dir``), then the OpenCV peers -> {scenario: {method: mean + runs}}."""
     from mope.slam.api import finished_run, run_slam, warm_up
     from mope.slam.config import parse_overrides, preset_config
     from mope.synth import SynthConfig, generate
@@ -218,9 +221,9 @@ def summarize(by_seed: dict) -> dict:
     ``by_seed``: {seed: {scenario: {"mope"|"memoryless": {"metrics", "timing"}}}}. Returns
     {scenario: {"seeds", "ate_cm": {method: mean}, "ate_ratio" (of the means),
     "ate_ratio_per_seed", "ghost_diff_db": (mean, sd) or None, "gaussians_ratio",
-    "time_ratio" (means of the per-seed ratios), "mope_fps", "peers_ate_cm": {peer: mean ATE}
-    for the OpenCV peers every seed ran}}. sd is the sample standard
-    deviation (0 for one seed)."""
+    "time_ratio" (means of the per-seed ratios), "mope_fps", "oracle" (``_oracle_summary``),
+    "peers_ate_cm": {peer: mean ATE} for the OpenCV peers every seed ran}}. sd is the sample
+    standard deviation (0 for one seed)."""
     from statistics import mean, stdev
 
     runs = list(by_seed.values())
@@ -257,9 +260,10 @@ def summarize(by_seed: dict) -> dict:
 
 
 def _oracle_summary(per: list) -> dict | None:
-    """The oracle row over the seeds (when every seed ran it): mean ATE (cm), its ratio to
-    memoryless's mean, and the mean ghost difference to memoryless (dB, None without ghosts)."""
-    from statistics import mean
+    """The oracle row over the seeds (None unless every seed ran it): {"ate_cm" (mean),
+    "ate_ratio" (to memoryless's mean), "ghost_diff_db": (mean, sd) of the per-seed differences
+    to memoryless, or None without ghost metrics}."""
+    from statistics import mean, stdev
 
     if not all(ORACLE in p for p in per):
         return None
@@ -268,7 +272,9 @@ def _oracle_summary(per: list) -> dict | None:
     diffs = [p[ORACLE]["metrics"].get("ghost_psnr_db") - p["memoryless"]["metrics"]["ghost_psnr_db"]
              for p in per if p[ORACLE]["metrics"].get("ghost_psnr_db") is not None
              and p["memoryless"]["metrics"].get("ghost_psnr_db") is not None]
-    return {"ate_cm": ate, "ate_ratio": ate / base, "ghost_diff_db": mean(diffs) if diffs else None}
+    return {"ate_cm": ate, "ate_ratio": ate / base,
+            "ghost_diff_db": ((mean(diffs), stdev(diffs) if len(diffs) > 1 else 0.0)
+                              if diffs else None)}
 
 
 def summary_table(summary: dict) -> str:
@@ -293,7 +299,7 @@ def _oracle_text(o: dict | None) -> str:
         return ""
     g = o["ghost_diff_db"]
     return (f"  {ORACLE} ATE {o['ate_cm']:.2f} (ratio {o['ate_ratio']:.2f}, ghost diff "
-            f"{'n/a' if g is None else f'{g:+.2f} dB'})")
+            f"{'n/a' if g is None else f'{g[0]:+.2f} +- {g[1]:.2f} dB'})")
 
 
 def cli() -> int:

@@ -71,7 +71,7 @@ def _seeds(doc: dict) -> list[str]:
                     f"{'n/a' if g is None else f'{g[0]:+.2f} ± {g[1]:.2f}'} | "
                     f"{_f(s['gaussians_ratio'])} | {_f(s['time_ratio'])} | {_f(s['mope_fps'])} |"
                     + (f" {_f(o.get('ate_cm'))} | {_f(o.get('ate_ratio'))} | "
-                       f"{'n/a' if og is None else f'{og:+.2f}'} |"
+                       f"{'n/a' if og is None else f'{og[0]:+.2f} ± {og[1]:.2f}'} |"
                        if oracle else "")
                     + "".join(f" {_f(s.get('peers_ate_cm', {}).get(p))} |" for p in peers))
     return rows

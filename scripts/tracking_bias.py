@@ -124,8 +124,11 @@ def _image_shift(gray, render, alpha_min: float) -> tuple[float, float]:
 
 
 def _depth_shift(depth, render, alpha_min: float) -> tuple[float, float]:
-    """As ``_image_shift`` for the render's depth against the frame's depth (H,W), 0 = hole; the
-    frame's holes take the render's value, so they pull toward no shift."""
+    """As ``_image_shift`` for the render's depth against the frame's depth (H,W), 0 = hole.
+    The frame's holes take the render's value: that pulls the shift toward zero by about the
+    holes' share of the pixels (a few % on the sensor's edge bands), where leaving them at 0
+    makes them the strongest edges in the image, and filling them from their neighbours moves
+    the depth edges they lie on."""
     rd = render.depth.detach().cpu().numpy().astype(np.float32)
     fd = depth.detach().cpu().numpy().astype(np.float32)
     return _ecc_shift(np.where(fd > 0, fd, rd), rd, render.alpha.detach().cpu().numpy() > alpha_min)
@@ -138,7 +141,7 @@ def _ecc_shift(template: np.ndarray, image: np.ndarray, valid: np.ndarray) -> tu
     pixel). NaN when it does not converge (a blank render)."""
     import cv2
 
-    # eroded, as the tracker erodes its own: the image gradients at the mask's edge see the noise
+    # eroded: the image gradients at the mask's edge see what lies beyond it
     mask = cv2.erode(valid.astype(np.uint8), np.ones((5, 5), np.uint8))
     warp = np.eye(2, 3, dtype=np.float32)
     crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-6)

@@ -77,9 +77,15 @@ def test_the_oracle_row_is_summarised_against_memoryless(slam_bench):
     }
     o = slam_bench.summarize(by_seed)["linger"]["oracle"]
     assert o["ate_cm"] == pytest.approx(0.3) and o["ate_ratio"] == pytest.approx(0.6)  # 0.3 / 0.5
-    assert o["ghost_diff_db"] == pytest.approx(1.25)  # mean of +2.0 and +0.5
+    # +2.0 and +0.5: mean 1.25, sample sd 1.5 / sqrt(2)
+    assert o["ghost_diff_db"] == pytest.approx((1.25, 1.5 / math.sqrt(2)))
     text = slam_bench.summary_table(slam_bench.summarize(by_seed))
-    assert f"{oracle} ATE 0.30 (ratio 0.60, ghost diff +1.25 dB)" in text
+    assert f"{oracle} ATE 0.30 (ratio 0.60, ghost diff +1.25 +- 1.06 dB)" in text
+    for seed in by_seed.values():  # a scene without ghost metrics says so
+        seed["linger"][oracle]["metrics"]["ghost_psnr_db"] = None
+    assert slam_bench.summarize(by_seed)["linger"]["oracle"]["ghost_diff_db"] is None
+    assert f"{oracle} ATE 0.30 (ratio 0.60, ghost diff n/a)" in \
+        slam_bench.summary_table(slam_bench.summarize(by_seed))
     del by_seed[1]["linger"][oracle]  # a seed without it: no oracle summary
     assert slam_bench.summarize(by_seed)["linger"]["oracle"] is None
     assert oracle not in slam_bench.summary_table(slam_bench.summarize(by_seed))
@@ -92,3 +98,9 @@ def test_the_oracle_config_reads_the_sequence_masks_from_the_first_frame(slam_be
     assert cfg.semantic.kind == "folder" and cfg.semantic.folder == str((tmp_path / "mask").resolve())
     assert cfg.permanence.semantic_needs_motion is False
     assert cfg.ablation.semantic_prior  # the prior the masks replace is on in mope's preset
+
+
+def test_the_oracle_needs_memoryless_among_the_methods(slam_bench, capsys):
+    with pytest.raises(SystemExit):
+        slam_bench.main(["--oracle", "--methods", "mope", "--out", "unused"])
+    assert "--oracle is summarised against memoryless" in capsys.readouterr().err

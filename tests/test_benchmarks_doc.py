@@ -121,14 +121,14 @@ def test_seeds_table_has_the_oracle_columns_when_a_scenario_ran_it(tmp_path, loa
             "ate_ratio_per_seed": [0.8], "ghost_diff_db": None, "gaussians_ratio": 0.9,
             "time_ratio": 1.0, "mope_fps": 2.0}
     f.write_text(json.dumps({"seeds": {"0": {}}, "summary": {
-        "stop_and_go": {**base, "oracle": {"ate_cm": 0.45, "ate_ratio": 0.9, "ghost_diff_db": 0.25},
+        "stop_and_go": {**base, "oracle": {"ate_cm": 0.45, "ate_ratio": 0.9, "ghost_diff_db": [0.25, 0.05]},
                         "peers_ate_cm": {"cv-rgbd": 4.2}},
         "static": {**base, "oracle": None, "peers_ate_cm": {"cv-rgbd": 4.0}}}}))
     lines = bd.render([f]).splitlines()
     assert " mope+gt ATE cm | mope+gt / memoryless | mope+gt ghost diff dB | cv-rgbd ATE cm |" \
         in lines[2]
     assert lines[3].count("|") == lines[2].count("|")
-    assert lines[4].endswith("| 2.00 | 0.45 | 0.90 | +0.25 | 4.20 |")
+    assert lines[4].endswith("| 2.00 | 0.45 | 0.90 | +0.25 ± 0.05 | 4.20 |")
     assert lines[5].endswith("| 2.00 | n/a | n/a | n/a | 4.00 |")
 
 

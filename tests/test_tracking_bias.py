@@ -44,7 +44,8 @@ def test_depth_shift_recovers_a_known_subpixel_translation_through_holes(dx, dy,
     rng = np.random.default_rng(1)
     field, moved = _shifted_pair(dx, dy, rng)
     depth = 2.0 + field  # metres: a smooth surface 2-3 m away
-    depth[rng.random(depth.shape) < 0.1] = 0.0  # the sensor's holes
+    # the sensor's holes: bands, as at depth edges, and a blob
+    depth[:, 70:73] = depth[50:53, :] = depth[80:95, 20:40] = 0.0
     render = SimpleNamespace(depth=torch.from_numpy(2.0 + moved), alpha=torch.ones(120, 160))
     sx, sy = load_script("tracking_bias")._depth_shift(torch.from_numpy(depth), render, 0.95)
-    assert sx == pytest.approx(dx, abs=0.03) and sy == pytest.approx(dy, abs=0.03)
+    assert sx == pytest.approx(dx, abs=0.02) and sy == pytest.approx(dy, abs=0.02)
