@@ -99,12 +99,16 @@ def test_memory_table(tmp_path, load_script):
         bd.render([f])
 
 
+#: one scenario's summary over seeds as benchmarks/slam.py writes it, without peers or oracle
+_SCENARIO_SUMMARY = {"seeds": [0], "ate_cm": {"mope": 0.4, "memoryless": 0.5}, "ate_ratio": 0.8,
+                     "ate_ratio_per_seed": [0.8], "ghost_diff_db": None, "gaussians_ratio": 0.9,
+                     "time_ratio": 1.0, "mope_fps": 2.0}
+
+
 def test_seeds_table_has_the_peers_columns(tmp_path, load_script):
     bd = load_script("benchmarks_doc")
     f = tmp_path / "peers.json"
-    base = {"seeds": [0], "ate_cm": {"mope": 0.4, "memoryless": 0.5}, "ate_ratio": 0.8,
-            "ate_ratio_per_seed": [0.8], "ghost_diff_db": None, "gaussians_ratio": 0.9,
-            "time_ratio": 1.0, "mope_fps": 2.0}
+    base = _SCENARIO_SUMMARY
     f.write_text(json.dumps({"seeds": {"0": {}}, "summary": {
         "static": {**base, "peers_ate_cm": {"cv-fasticp": 7.1, "cv-fasticp+gt": 7.0}},
         "linger": base}}))
@@ -117,9 +121,7 @@ def test_seeds_table_has_the_peers_columns(tmp_path, load_script):
 def test_seeds_table_has_the_oracle_columns_when_a_scenario_ran_it(tmp_path, load_script):
     bd = load_script("benchmarks_doc")
     f = tmp_path / "oracle.json"
-    base = {"seeds": [0], "ate_cm": {"mope": 0.4, "memoryless": 0.5}, "ate_ratio": 0.8,
-            "ate_ratio_per_seed": [0.8], "ghost_diff_db": None, "gaussians_ratio": 0.9,
-            "time_ratio": 1.0, "mope_fps": 2.0}
+    base = _SCENARIO_SUMMARY
     f.write_text(json.dumps({"seeds": {"0": {}}, "summary": {
         "stop_and_go": {**base, "oracle": {"ate_cm": 0.45, "ate_ratio": 0.9, "ghost_diff_db": [0.25, 0.05]},
                         "peers_ate_cm": {"cv-rgbd": 4.2}},
