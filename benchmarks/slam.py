@@ -224,7 +224,7 @@ def summarize(by_seed: dict) -> dict:
     "time_ratio" (means of the per-seed ratios), "mope_fps", "oracle" (``_oracle_summary``),
     "peers_ate_cm": {peer: mean ATE} for the OpenCV peers every seed ran}}. sd is the sample
     standard deviation (0 for one seed)."""
-    from statistics import mean, stdev
+    from statistics import mean
 
     runs = list(by_seed.values())
     out: dict = {}
@@ -233,9 +233,6 @@ def summarize(by_seed: dict) -> dict:
         if len(per) != len(runs):
             continue
         ate = {m: [p[m]["metrics"]["ate_rmse_m"] * 100 for p in per] for m in ("mope", "memoryless")}
-        ghost = [(p["mope"]["metrics"].get("ghost_psnr_db"), p["memoryless"]["metrics"].get("ghost_psnr_db"))
-                 for p in per]
-        diffs = [g - h for g, h in ghost if g is not None and h is not None]
         total = [(p["mope"]["timing"]["ms_per_frame"]["total"],
                   p["memoryless"]["timing"]["ms_per_frame"]["total"]) for p in per]
         out[sc] = {
@@ -243,8 +240,7 @@ def summarize(by_seed: dict) -> dict:
             "ate_cm": {m: mean(v) for m, v in ate.items()},
             "ate_ratio": mean(ate["mope"]) / mean(ate["memoryless"]),
             "ate_ratio_per_seed": [x / y for x, y in zip(ate["mope"], ate["memoryless"])],
-            "ghost_diff_db": ((mean(diffs), stdev(diffs) if len(diffs) > 1 else 0.0)
-                              if diffs else None),
+            "ghost_diff_db": _ghost_diff(per, "mope"),
             "gaussians_ratio": mean(p["mope"]["metrics"]["num_gaussians"]
                                     / max(p["memoryless"]["metrics"]["num_gaussians"], 1)
                                     for p in per),
@@ -259,22 +255,28 @@ def summarize(by_seed: dict) -> dict:
     return out
 
 
+def _ghost_diff(per: list, method: str) -> tuple[float, float] | None:
+    """(mean, sample sd; 0 for one seed) over the seeds of ``method``'s ghost PSNR minus
+    memoryless's, from the seeds where both have one; None where none has."""
+    from statistics import mean, stdev
+
+    ghost = [(p[method]["metrics"].get("ghost_psnr_db"), p["memoryless"]["metrics"].get("ghost_psnr_db"))
+             for p in per]
+    diffs = [g - h for g, h in ghost if g is not None and h is not None]
+    return (mean(diffs), stdev(diffs) if len(diffs) > 1 else 0.0) if diffs else None
+
+
 def _oracle_summary(per: list) -> dict | None:
     """The oracle row over the seeds (None unless every seed ran it): {"ate_cm" (mean),
     "ate_ratio" (to memoryless's mean), "ghost_diff_db": (mean, sd) of the per-seed differences
     to memoryless, or None without ghost metrics}."""
-    from statistics import mean, stdev
+    from statistics import mean
 
     if not all(ORACLE in p for p in per):
         return None
     ate = mean(p[ORACLE]["metrics"]["ate_rmse_m"] * 100 for p in per)
     base = mean(p["memoryless"]["metrics"]["ate_rmse_m"] * 100 for p in per)
-    diffs = [p[ORACLE]["metrics"].get("ghost_psnr_db") - p["memoryless"]["metrics"]["ghost_psnr_db"]
-             for p in per if p[ORACLE]["metrics"].get("ghost_psnr_db") is not None
-             and p["memoryless"]["metrics"].get("ghost_psnr_db") is not None]
-    return {"ate_cm": ate, "ate_ratio": ate / base,
-            "ghost_diff_db": ((mean(diffs), stdev(diffs) if len(diffs) > 1 else 0.0)
-                              if diffs else None)}
+    return {"ate_cm": ate, "ate_ratio": ate / base, "ghost_diff_db": _ghost_diff(per, ORACLE)}
 
 
 def summary_table(summary: dict) -> str:
