@@ -12,7 +12,10 @@ Printed: ATE after Sim(3) alignment (cm; all three, so they compare), the scale 
 Sim(3) scale of the first third against the last third of the trajectory, |s_last/s_first - 1|;
 the RGB-D row shows how much of it is tracking noise), ghost-region PSNR, ms per frame (and the
 ``depth`` stage's share), a summary over the seeds (means) and the targets, each with its
-value and PASS / FAIL:
+value and PASS / FAIL. Beside them the classical peer on the same frames (``--peers``, default
+``rgbd``: OpenCV's frame-to-frame RgbdICP odometry, ``cv-rgbd``), with the sensor depth: no
+classical monocular odometry ships with OpenCV, so the peer is the classical reference for
+what the sensor depth gives, beside mope RGB-D. The targets are:
 
 * static: mope-mono ATE <= 2x mope RGB-D's;
 * stop_and_go, linger: mope-mono ATE <= 0.85x memoryless-mono's;
@@ -34,6 +37,8 @@ import sys
 from pathlib import Path
 
 RUNS = ("mope-mono", "memoryless-mono", "mope-rgbd")
+PEER_COLORS = {"cv-rgbd": "tab:green", "cv-fasticp": "tab:olive", "cv-icp": "tab:brown",
+               "cv-rgb": "tab:purple"}
 MEASURES = ("ate_sim3_m", "scale_drift", "ghost_psnr_db", "ms_per_frame", "depth_ms_per_frame")
 DYNAMIC = ("stop_and_go", "linger")
 TARGET_FRAMES = 240  # the scale-drift target is stated over this many frames
@@ -61,6 +66,9 @@ def main(argv=None) -> int:
     ap.add_argument("--rgbd-scenarios", nargs="*", default=None,
                     help="run mope RGB-D only on these scenarios (default: all; the targets need "
                          "it on static only, and benchmarks/slam.py runs it on the others)")
+    ap.add_argument("--peers", nargs="*", default=["rgbd"],
+                    help="OpenCV odometry variants (mope.bench.odometry_cv.VARIANTS) run on the "
+                         "same frames with the sensor depth (none: --peers with no value)")
     ap.add_argument("--keep-finished", action="store_true",
                     help="reuse a run folder that holds a completed run of the same data and "
                          "config instead of running it again (an interrupted sweep goes on)")
@@ -156,7 +164,34 @@ def run_one(a, scenario: str, seed: int, overrides: dict, warm: bool = False) ->
                      "num_gaussians": m.get("num_gaussians"), "lost_frames": m.get("lost_frames"),
                      "depth_alignment": {k: v for k, v in (m.get("depth_alignment") or {}).items()
                                          if k not in ("s", "t")} or None}
+    for variant in a.peers:
+        out[f"cv-{variant}"] = peer_row(data, a.out / "runs" / f"{scenario}_s{seed}" /
+                                        f"cv-{variant}", variant)
     return out
+
+
+def peer_row(data: Path, run_dir: Path, variant: str) -> dict:
+    """One OpenCV odometry run (sensor depth) on ``data``, measured as the mope rows are: ATE
+    after Sim(3) alignment and the scale drift of its trajectory, its ms per frame."""
+    from mope import eval as ev
+    from mope.bench.odometry_cv import CvOdometryConfig, run_cv_odometry
+    from mope.data import open_sequence
+
+    run_cv_odometry(open_sequence(data), run_dir, CvOdometryConfig(variant=variant))
+    timing = json.loads((run_dir / "timing.json").read_text())
+    ate = ev.evaluate_trajectory(run_dir / "traj_est.txt", data / "groundtruth.txt",
+                                 align="sim3")
+    drift = ev.scale_drift(run_dir / "traj_est.txt", data / "groundtruth.txt")
+    return {"ate_sim3_m": ate["ate_rmse_m"], "sim3_scale": ate["scale"],
+            "scale_drift": drift["scale_drift"], "ghost_psnr_db": None,
+            "ms_per_frame": timing["ms_per_frame"]["total"], "depth_ms_per_frame": None,
+            "cpu_ms_per_frame": timing.get("cpu_ms_per_frame"), "num_gaussians": None,
+            "lost_frames": None, "depth_alignment": None}
+
+
+def run_names(runs: dict) -> list[str]:
+    """The names in ``runs`` in table order: mope's runs (RUNS), then the peers."""
+    return [n for n in RUNS if n in runs] + [n for n in runs if n not in RUNS]
 
 
 def _f(x, scale=1.0, nd=2):
@@ -168,12 +203,13 @@ def table(results: dict) -> str:
             f"{'ms/frame':>9} {'depth ms':>9} {'Gaussians':>9}")
     lines = [head, "-" * len(head)]
     for key, runs in results.items():
-        for name in (n for n in RUNS if n in runs):
+        for name in run_names(runs):
             r = runs[name]
             lines.append(f"{key + ' ' + name:<34} {_f(r['ate_sim3_m'], 100):>11} "
                          f"{_f(r['scale_drift'], 100, 1) + ' %':>11} "
                          f"{_f(r['ghost_psnr_db']):>9} {_f(r['ms_per_frame'], 1, 0):>9} "
-                         f"{_f(r['depth_ms_per_frame'], 1, 1):>9} {r['num_gaussians']:>9}")
+                         f"{_f(r['depth_ms_per_frame'], 1, 1):>9} "
+                         f"{_f(r['num_gaussians'], 1, 0):>9}")
     return "\n".join(lines)
 
 
@@ -202,7 +238,7 @@ def summary_table(summary: dict) -> str:
             f"{'ms/frame':>9} {'depth ms':>9}")
     lines = [head, "-" * len(head)]
     for scenario, runs in summary.items():
-        for name in (n for n in RUNS if n in runs):
+        for name in run_names(runs):
             d = runs[name]
             lines.append(f"{scenario + ' ' + name:<34} {_f(d['ate_sim3_m']['mean'], 100):>11} "
                          f"{_f(d['scale_drift']['mean'], 100, 1) + ' %':>11} "
@@ -272,17 +308,19 @@ def figure(summary: dict, results: dict, path: Path, subtitle: str) -> None:
               ("ghost_psnr_db", 1, "ghost-region PSNR (dB)"),
               ("ms_per_frame", 1, "time per frame (ms)")]
     scenarios = list(summary)
-    colors = {"mope-mono": "tab:red", "memoryless-mono": "tab:blue", "mope-rgbd": "tab:gray"}
+    colors = {"mope-mono": "tab:red", "memoryless-mono": "tab:blue", "mope-rgbd": "tab:gray",
+              **PEER_COLORS}
+    names = run_names({n: None for sc in scenarios for n in [*RUNS, *summary[sc]]})
     fig, axes = plt.subplots(1, 4, figsize=(17, 4.2))
     x = np.arange(len(scenarios))
-    w = 0.8 / len(RUNS)
+    w = 0.8 / len(names)
     for ax, (k, scale, label) in zip(axes, panels):
-        for j, name in enumerate(RUNS):
+        for j, name in enumerate(names):
             none = {"mean": None, "values": []}  # a run left out (--rgbd-scenarios)
             means = [summary[sc].get(name, {}).get(k, none)["mean"] for sc in scenarios]
-            pos = x + (j - (len(RUNS) - 1) / 2) * w
+            pos = x + (j - (len(names) - 1) / 2) * w
             ax.bar(pos, [np.nan if m is None else m * scale for m in means], w,
-                   color=colors[name], alpha=0.8, label=name)
+                   color=colors.get(name, "tab:cyan"), alpha=0.8, label=name)
             for p, sc, m in zip(pos, scenarios, means):
                 vals = [v * scale for v in summary[sc].get(name, {}).get(k, none)["values"]
                         if v is not None]
@@ -298,7 +336,8 @@ def figure(summary: dict, results: dict, path: Path, subtitle: str) -> None:
     axes[0].legend(fontsize=8)
     axes[1].legend(fontsize=8, handles=[h for h in axes[1].get_legend_handles_labels()[0]
                                         if h.get_label().startswith("target")])
-    fig.suptitle(f"monocular depth: mope-mono vs memoryless-mono vs mope RGB-D ({subtitle}; "
+    fig.suptitle(f"monocular depth: mope-mono vs memoryless-mono vs mope RGB-D and the OpenCV "
+                 f"peer ({subtitle}; "
                  f"bars: mean over seeds, dots: seeds)", fontsize=10)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)

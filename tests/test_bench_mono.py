@@ -77,3 +77,40 @@ def test_figure_is_written(mono, tmp_path):
     path = tmp_path / "f" / "mono.png"
     mono.figure(mono.summarize(RESULTS), RESULTS, path, "test")
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 10_000
+
+
+def test_peer_rows_sit_beside_the_runs_without_changing_the_targets(mono, tmp_path):
+    peer = {"ate_sim3_m": 0.02, "scale_drift": 0.05, "ghost_psnr_db": None, "ms_per_frame": 20.0,
+            "depth_ms_per_frame": None, "num_gaussians": None}
+    with_peer = {k: {**runs, "cv-rgbd": peer} for k, runs in RESULTS.items()}
+    s = mono.summarize(with_peer)
+    assert s["static"]["cv-rgbd"]["ate_sim3_m"]["mean"] == pytest.approx(0.02)
+    assert s["linger"]["cv-rgbd"]["ghost_psnr_db"] == {"mean": None, "n": 0,
+                                                        "values": [None, None]}
+    assert mono.targets(s, 240) == mono.targets(mono.summarize(RESULTS), 240)
+    # the peer after mope's runs, its missing ghost / depth / map size as n/a
+    rows = mono.table({"linger/seed0": with_peer["linger/seed0"]}).splitlines()[2:]
+    assert [r.split()[1] for r in rows] == ["mope-mono", "memoryless-mono", "mope-rgbd",
+                                            "cv-rgbd"]
+    assert rows[-1].split()[2:] == ["2.00", "5.0", "%", "n/a", "20", "n/a", "n/a"]
+    assert mono.summary_table(s).splitlines()[-1].split()[:3] == ["linger", "cv-rgbd", "2.00"]
+    path = tmp_path / "mono.png"
+    mono.figure(s, with_peer, path, "test")
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_peer_row_measures_the_opencv_trajectory_with_sim3(mono, tmp_path):
+    """The peer's row is its trajectory under Sim(3) alignment: below its SE(3) ATE, which the
+    OpenCV run reports itself (Sim(3) has one more degree of freedom, the scale, which a drifting
+    odometry never fits at exactly 1)."""
+    import json
+
+    from mope.synth import SynthConfig, generate
+
+    data = generate(SynthConfig(out=tmp_path / "seq", scenario="static", frames=12, width=160,
+                                height=120, seed=0, progress=False))
+    row = mono.peer_row(data, tmp_path / "cv", "rgbd")
+    se3 = json.loads((tmp_path / "cv" / "metrics.json").read_text())["ate_rmse_m"]
+    assert 0 < row["ate_sim3_m"] < se3 and row["sim3_scale"] != 1.0
+    assert row["ghost_psnr_db"] is None and row["ms_per_frame"] > 0
+    assert row["scale_drift"] >= 0 and (tmp_path / "cv" / "traj_est.txt").is_file()
