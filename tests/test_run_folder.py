@@ -79,6 +79,16 @@ def test_finished_run_is_reused_only_for_the_same_data_config_and_a_completed_st
     info = json.loads((out / "run.json").read_text())
     (out / "run.json").write_text(json.dumps({**info, "state": "interrupted"}))
     assert finished_run(seq, out, cfg) is None
+    # a run recorded with an override that a later default equals: the same config, reused
+    record = json.loads((out / "config.json").read_text())
+    (out / "run.json").write_text(json.dumps(info))
+    (out / "config.json").write_text(json.dumps(
+        {**record, "overrides": {**record["overrides"], "mapping.scale_factor": 0.5}}))
+    assert finished_run(seq, out, cfg) is not None
+    (out / "config.json").write_text(json.dumps(
+        {**record, "resolved": {**record["resolved"], "mapping": {
+            **record["resolved"]["mapping"], "scale_factor": 0.7}}}))
+    assert finished_run(seq, out, cfg) is None  # a resolved field differs
 
 
 def test_a_foreign_folder_is_refused_and_overwrite_keeps_foreign_files(seq, tmp_path, capsys):

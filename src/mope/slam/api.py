@@ -284,9 +284,13 @@ def finished_run(data: Path, out: Path, cfg: SlamConfig) -> dict | None:
         timing = json.loads((out / "timing.json").read_text())
     except (OSError, ValueError):
         return None
+    now = json.loads(json.dumps(json_safe(config_record(cfg))))
+    # the preset and every resolved field, not the overrides: those are relative to the defaults
+    # of the day, so an override that a later default equals would refuse the same config
     same = (info.get("state") == "completed" and metrics.get("completed") is True
             and info.get("data") == str(Path(data).resolve())
-            and config == json.loads(json.dumps(json_safe(config_record(cfg)))))
+            and {k: config.get(k) for k in ("preset", "resolved")}
+            == {k: now[k] for k in ("preset", "resolved")})
     return {"metrics": metrics, "timing": timing, "out": out} if same else None
 
 
