@@ -187,7 +187,7 @@ class MappingConfig:
     """Keyframes (and beta's training) in the map's brightness a I + b (the tracker's exposure)."""
     init_opacity: float = 0.9
     """Initial opacity of new Gaussians."""
-    scale_factor: float = 0.7
+    scale_factor: float = 0.5
     """Initial scale of a new Gaussian: scale_factor * depth / f_map * insert_stride (m)."""
     iterations: int = 15
     """Window optimisation iterations per keyframe (one random window keyframe each)."""
