@@ -3,12 +3,13 @@
     python benchmarks/mono.py [--frames 240] [--width 320] [--height 240] [--seeds 0 1 2]
                               [--scenarios static stop_and_go linger] [--out DIR] [--json OUT]
                               [--set key=value ...] [--depth-model FILE.onnx] [--warmup-frames 8]
+                              [--peers rgbd ...] [--keep-finished]
 
 Per scenario and seed, one synthetic sequence (``mope synth --write-relative-prior``) and three
 runs: ``mope-mono`` and ``memoryless-mono`` take depth from the sequence's relative prior
 (``depth_prior_relative/``: inverse depth with an unknown per-frame scale and shift, aligned to
 the map every frame), or from ``--depth-model`` when given; ``mope-rgbd`` takes the sensor depth.
-Printed: ATE after Sim(3) alignment (cm; all three, so they compare), the scale drift (the
+Printed: ATE after Sim(3) alignment (cm; every row, so they compare), the scale drift (the
 Sim(3) scale of the first third against the last third of the trajectory, |s_last/s_first - 1|;
 the RGB-D row shows how much of it is tracking noise), ghost-region PSNR, ms per frame (and the
 ``depth`` stage's share), a summary over the seeds (means) and the targets, each with its
@@ -66,9 +67,11 @@ def main(argv=None) -> int:
     ap.add_argument("--rgbd-scenarios", nargs="*", default=None,
                     help="run mope RGB-D only on these scenarios (default: all; the targets need "
                          "it on static only, and benchmarks/slam.py runs it on the others)")
-    ap.add_argument("--peers", nargs="*", default=["rgbd"],
-                    help="OpenCV odometry variants (mope.bench.odometry_cv.VARIANTS) run on the "
-                         "same frames with the sensor depth (none: --peers with no value)")
+    from mope.bench.odometry_cv import VARIANTS
+
+    ap.add_argument("--peers", nargs="*", default=["rgbd"], choices=VARIANTS,
+                    help="OpenCV odometry variants run on the same frames with the sensor depth, "
+                         "on every scenario and always anew (cheap; none: --peers with no value)")
     ap.add_argument("--keep-finished", action="store_true",
                     help="reuse a run folder that holds a completed run of the same data and "
                          "config instead of running it again (an interrupted sweep goes on)")
@@ -336,8 +339,9 @@ def figure(summary: dict, results: dict, path: Path, subtitle: str) -> None:
     axes[0].legend(fontsize=8)
     axes[1].legend(fontsize=8, handles=[h for h in axes[1].get_legend_handles_labels()[0]
                                         if h.get_label().startswith("target")])
-    fig.suptitle(f"monocular depth: mope-mono vs memoryless-mono vs mope RGB-D and the OpenCV "
-                 f"peer ({subtitle}; "
+    peers = " and the OpenCV peer" if any(n not in RUNS for n in names) else ""
+    fig.suptitle(f"monocular depth: mope-mono vs memoryless-mono vs mope RGB-D{peers} "
+                 f"({subtitle}; "
                  f"bars: mean over seeds, dots: seeds)", fontsize=10)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)

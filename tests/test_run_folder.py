@@ -83,12 +83,16 @@ def test_finished_run_is_reused_only_for_the_same_data_config_and_a_completed_st
     record = json.loads((out / "config.json").read_text())
     (out / "run.json").write_text(json.dumps(info))
     (out / "config.json").write_text(json.dumps(
-        {**record, "overrides": {**record["overrides"], "mapping.scale_factor": 0.5}}))
+        {**record, "overrides": {**record["overrides"],
+                                 "mapping.scale_factor": SlamConfig().mapping.scale_factor}}))
     assert finished_run(seq, out, cfg) is not None
     (out / "config.json").write_text(json.dumps(
         {**record, "resolved": {**record["resolved"], "mapping": {
-            **record["resolved"]["mapping"], "scale_factor": 0.7}}}))
+            **record["resolved"]["mapping"],
+            "scale_factor": SlamConfig().mapping.scale_factor + 0.1}}}))
     assert finished_run(seq, out, cfg) is None  # a resolved field differs
+    (out / "config.json").write_text("[]")  # valid JSON, not a record
+    assert finished_run(seq, out, cfg) is None
 
 
 def test_a_foreign_folder_is_refused_and_overwrite_keeps_foreign_files(seq, tmp_path, capsys):

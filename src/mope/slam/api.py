@@ -287,7 +287,8 @@ def finished_run(data: Path, out: Path, cfg: SlamConfig) -> dict | None:
     now = json.loads(json.dumps(json_safe(config_record(cfg))))
     # the preset and every resolved field, not the overrides: those are relative to the defaults
     # of the day, so an override that a later default equals would refuse the same config
-    same = (info.get("state") == "completed" and metrics.get("completed") is True
+    same = (isinstance(config, dict) and isinstance(info, dict) and isinstance(metrics, dict)
+            and info.get("state") == "completed" and metrics.get("completed") is True
             and info.get("data") == str(Path(data).resolve())
             and {k: config.get(k) for k in ("preset", "resolved")}
             == {k: now[k] for k in ("preset", "resolved")})
