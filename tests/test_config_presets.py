@@ -11,7 +11,7 @@ from mope.errors import ConfigError
 from mope.slam import config as C
 from mope.slam.config import (ABLATION_ROWS, PRESETS, SlamConfig, apply_overrides,
                               config_overrides, config_record, load_config, preset_config,
-                              tracking_settings)
+                              mapping_settings, tracking_settings)
 
 # (p_t = m_t, semantic prior, insertion gate, opacity decay) of each preset, written out from
 # the paper's comparison and its ablation table
@@ -125,6 +125,18 @@ def test_monocular_runs_track_with_the_mono_depth_weight():
     assert tracking_settings(keep).depth_weight == 0.7
 
 
+def test_monocular_runs_insert_with_the_mono_behind_tolerance():
+    rgbd = preset_config("mope", {"mapping.insert_behind_rel": 0.04})
+    assert mapping_settings(rgbd).insert_behind_rel == 0.04
+    assert mapping_settings(rgbd) is rgbd.mapping
+    mono = apply_overrides(rgbd, {"depth_prior_kind": "relative", "mono.insert_behind_rel": 0.2})
+    assert mapping_settings(mono).insert_behind_rel == 0.2
+    assert mono.mapping.insert_behind_rel == 0.04  # the config keeps what was given
+    assert mapping_settings(mono).iterations == mono.mapping.iterations
+    keep = apply_overrides(mono, {"mono.insert_behind_rel": None})
+    assert mapping_settings(keep).insert_behind_rel == 0.04
+
+
 def test_mope_run_starts_from_the_preset_then_the_file_then_the_flags(tmp_path):
     from mope.slam.cli import _parse_run
 
@@ -174,16 +186,19 @@ def test_the_bench_runs_each_row_from_its_preset():
     assert c.permanence.tau_ins == 0.7
 
 
-def test_the_system_tracks_with_the_mono_weight_and_keeps_the_config_as_given():
+def test_the_system_tracks_and_maps_with_the_mono_settings_and_keeps_the_config_as_given():
     from mope.data.frame import Intrinsics
     from mope.slam.system import System
 
     cfg = preset_config("memoryless", {"depth_prior_kind": "relative", "semantic.kind": "none",
                                        "uncertainty.extractor": "handcrafted",
-                                       "mono.tracking_depth_weight": 0.25})
+                                       "mono.tracking_depth_weight": 0.25,
+                                       "mono.insert_behind_rel": 0.3})
     system = System(cfg, Intrinsics(60.0, 60.0, 32.0, 24.0, 64, 48), device="cpu")
     try:
         assert system.tracker.cfg.depth_weight == 0.25
+        assert system.mapper.cfg.insert_behind_rel == 0.3
+        assert system.cfg.mapping.insert_behind_rel == 0.05
         assert system.mapper.tracking.depth_weight == 0.25  # pose refinement aligns the same way
         assert system.cfg == cfg and system.cfg.tracking.depth_weight == 1.0
         assert system.cfg.permanence.memoryless and system.semantic is None

@@ -47,6 +47,8 @@ class MonoDepthConfig:
     """Monocular runs: the tracker's depth-term weight lambda_D (None: tracking.depth_weight)."""
     metric_refine_scale: bool = False
     """Metric models: fit a per-frame scale (no shift) to the map; off: the output as is."""
+    insert_behind_rel: float | None = 0.15
+    """Monocular runs: insert where the map lies this far behind D_t (None: mapping's field)."""
 
     def __post_init__(self) -> None:
         from mope.errors import FLAG, Rule, check_fields, count, num
@@ -70,4 +72,5 @@ class MonoDepthConfig:
             "trim_fraction": num(0, 1, lo_open=True), "prior_weight": num(0),
             "align_max_pixels": count(100, 10_000_000), "min_pixels": count(3, 10_000_000),
             "disagree_rel": num(0), "max_depth": num(0, lo_open=True),
-            "tracking_depth_weight": num(0, none=True), "metric_refine_scale": FLAG})
+            "tracking_depth_weight": num(0, none=True), "metric_refine_scale": FLAG,
+            "insert_behind_rel": num(0, none=True)})

@@ -18,7 +18,8 @@ A config carries the name of its preset (``SlamConfig.preset``; build configs wi
 (``config_record``) holds that name, the fields that differ from it and the whole config, and
 reading it back (``load_config``) refuses a file whose preset no longer gives those values.
 No setting is derived from another inside the config; the one rule that picks between two
-fields is ``tracking_settings`` (monocular depth: ``mono.tracking_depth_weight``).
+fields is ``tracking_settings`` / ``mapping_settings`` (monocular depth:
+``mono.tracking_depth_weight``, ``mono.insert_behind_rel``).
 """
 
 from __future__ import annotations
@@ -435,6 +436,17 @@ def tracking_settings(cfg: SlamConfig) -> TrackingConfig:
     if is_monocular(cfg) and cfg.mono.tracking_depth_weight is not None:
         return dataclasses.replace(cfg.tracking, depth_weight=cfg.mono.tracking_depth_weight)
     return cfg.tracking
+
+
+def mapping_settings(cfg: SlamConfig) -> MappingConfig:
+    """The mapper's settings of a run: ``cfg.mapping``, except that on monocular depth the
+    behind-surface insertion tolerance is ``mono.insert_behind_rel`` unless that is None (a
+    network's depth is off the map by several percent per frame, so the sensor's tolerance
+    would stack a new Gaussian in front of the surface wherever it errs). Both fields stay as
+    given in the config."""
+    if is_monocular(cfg) and cfg.mono.insert_behind_rel is not None:
+        return dataclasses.replace(cfg.mapping, insert_behind_rel=cfg.mono.insert_behind_rel)
+    return cfg.mapping
 
 
 def is_monocular(cfg: SlamConfig) -> bool:

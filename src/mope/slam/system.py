@@ -31,7 +31,7 @@ from mope.data import DataError, Frame, Intrinsics
 from mope.depth import make_depth_source
 from mope.errors import ConfigError
 from mope.permanence import (PosteriorState, measurement, semantic_evidence, tracking_weight)
-from mope.slam.config import SlamConfig, tracking_settings
+from mope.slam.config import SlamConfig, mapping_settings, tracking_settings
 from mope.render import RenderOutput
 from mope.slam.gaussians import EmptyRender, GaussianMap, render_map
 from mope.slam.keyframes import Keyframe, KeyframeDecision, KeyframeManager, decide_keyframe
@@ -247,7 +247,7 @@ class System:
         self.tracker = Tracker(tracking)
         self.keyframes = KeyframeManager(cfg.keyframes)
         self.mapper = Mapper(self.map, self.uncertainty, self.cam.map.K, self.cam.map.w,
-                             self.cam.map.h, cfg.mapping, cfg.permanence, cfg.ablation,
+                             self.cam.map.h, mapping_settings(cfg), cfg.permanence, cfg.ablation,
                              self.backend, cfg.seed, tracking)
         self.frames = 0
         self.lost_frames = 0
