@@ -84,6 +84,25 @@ def test_opencv_rgbd_on_sensor_depth_beats_standing_still(data, tmp_path):
     assert evaluate_trajectory(tmp_path / "rgbd" / "traj_est.txt", gt)["ate_rmse_m"] == pytest.approx(m["ate_rmse_m"])
 
 
+def test_opencv_fasticp_repeats_to_the_bit_and_keeps_the_thread_setting(data, tmp_path):
+    """FastICP's parallel reduction is order-dependent: the peer runs OpenCV on one thread, so
+    the same frames give the same trajectory twice, and the caller's thread count is restored."""
+    import cv2
+
+    seq = open_sequence(data / f"stop_and_go-{W}x{H}-f{FRAMES}-s0")
+    before = cv2.getNumThreads()
+    cv2.setNumThreads(2)
+    try:
+        for k in range(2):
+            run_cv_odometry(seq, tmp_path / f"f{k}", CvOdometryConfig(variant="fasticp",
+                                                                      gt_masks=True))
+            assert cv2.getNumThreads() == 2
+    finally:
+        cv2.setNumThreads(before)
+    a, b = ((tmp_path / f"f{k}" / "traj_est.txt").read_text() for k in range(2))
+    assert a == b and len(a.splitlines()) == FRAMES + 1
+
+
 def test_gt_masks_remove_dynamic_pixels(data):
     seq = open_sequence(data / f"stop_and_go-{W}x{H}-f{FRAMES}-s0")
     fr = next(seq[i] for i in range(len(seq)) if seq[i].dynamic_mask.any())

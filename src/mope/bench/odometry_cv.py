@@ -155,8 +155,10 @@ def run_cv_odometry(sequence, out: Path, cfg: CvOdometryConfig, progress: bool =
     Pose chaining: ``compute(src=current, dst=previous)`` returns Rt with ``Rt * p_src = p_dst``,
     i.e. T_{prev<-cur}; so T_c2w(cur) = T_c2w(prev) @ Rt. The first pose is the identity (the ATE
     alignment removes the gauge). A failed pair keeps the previous pose (and is counted).
+    OpenCV runs on one thread meanwhile (its setting is restored after), so that two runs on the
+    same frames give the same trajectory to the bit.
     """
-    from mope.data.io import write_tum_trajectory
+    import cv2
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -167,6 +169,20 @@ def run_cv_odometry(sequence, out: Path, cfg: CvOdometryConfig, progress: bool =
     reset_peak_rss()
     K = sequence.intrinsics.K
     odo = _make_odometry(cfg, K)
+    # one OpenCV thread: FastICP's parallel reduction sums in another order on every run, so
+    # two runs on the same frames differed by up to 1.8 cm (one thread is as fast here)
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        return _chain(sequence, out, cfg, odo, n, progress)
+    finally:
+        cv2.setNumThreads(threads)
+
+
+def _chain(sequence, out: Path, cfg: CvOdometryConfig, odo, n: int, progress: bool) -> dict:
+    """The frame-to-frame loop of ``run_cv_odometry`` and its output files."""
+    from mope.data.io import write_tum_trajectory
+
     where = str(getattr(sequence, "root", getattr(sequence, "name", "sequence")))
 
     iterator = range(n)
