@@ -86,7 +86,9 @@ def test_opencv_rgbd_on_sensor_depth_beats_standing_still(data, tmp_path):
 
 def test_opencv_fasticp_repeats_to_the_bit_and_keeps_the_thread_setting(data, tmp_path):
     """FastICP's parallel reduction is order-dependent: the peer runs OpenCV on one thread, so
-    the same frames give the same trajectory twice, and the caller's thread count is restored."""
+    the same frames give the same trajectory twice, and the caller's thread count is restored.
+    Without the fix, four runs on two threads here gave four different trajectories (on a
+    machine with one core they would agree anyway)."""
     import cv2
 
     seq = open_sequence(data / f"stop_and_go-{W}x{H}-f{FRAMES}-s0")

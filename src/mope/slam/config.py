@@ -17,8 +17,8 @@ A config carries the name of its preset (``SlamConfig.preset``; build configs wi
 ``preset_config``: ``SlamConfig(preset=NAME)`` alone only names one); a run's ``config.json``
 (``config_record``) holds that name, the fields that differ from it and the whole config, and
 reading it back (``load_config``) refuses a file whose preset no longer gives those values.
-No setting is derived from another inside the config; the one rule that picks between two
-fields is ``tracking_settings`` / ``mapping_settings`` (monocular depth:
+No setting is derived from another inside the config; the two rules that pick between two
+fields are ``tracking_settings`` and ``mapping_settings`` (monocular depth:
 ``mono.tracking_depth_weight``, ``mono.insert_behind_rel``).
 """
 
