@@ -48,8 +48,7 @@ class MonoDepthConfig:
     metric_refine_scale: bool = False
     """Metric models: fit a per-frame scale (no shift) to the map; off: the output as is."""
     insert_behind_rel: float | None = 0.15
-    """Monocular runs: insert where the map lies more than this fraction of D_t behind it
-    (None: mapping.insert_behind_rel)."""
+    """Monocular runs: insert where the map lies over this fraction of D_t behind (None: mapping's)."""
 
     def __post_init__(self) -> None:
         from mope.errors import FLAG, Rule, check_fields, count, num
