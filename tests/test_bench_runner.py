@@ -103,6 +103,9 @@ def test_opencv_fasticp_repeats_to_the_bit_and_keeps_the_thread_setting(data, tm
         cv2.setNumThreads(before)
     a, b = ((tmp_path / f"f{k}" / "traj_est.txt").read_text() for k in range(2))
     assert a == b and len(a.splitlines()) == FRAMES + 1
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="threads must be an integer >= 0"):
+            CvOdometryConfig(threads=bad)
 
 
 def test_gt_masks_remove_dynamic_pixels(data):

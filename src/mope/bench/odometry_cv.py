@@ -56,10 +56,15 @@ class CvOdometryConfig:
     """ATE alignment of the estimate onto the ground truth (metric depth: se3)."""
     max_diff: float = 0.02
     """ATE timestamp association tolerance (s), the TUM tools' default."""
+    threads: int = 1
+    """OpenCV threads during the run (1: FastICP repeats to the bit; 0: OpenCV's own setting)."""
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
             raise ValueError(f"opencv odometry: variant must be one of {VARIANTS}, got {self.variant!r}")
+        if isinstance(self.threads, bool) or not isinstance(self.threads, int) or self.threads < 0:
+            raise ValueError(f"opencv odometry: threads must be an integer >= 0, got "
+                             f"{self.threads!r}")
         if not (0 <= self.min_depth < self.max_depth):
             raise ValueError(f"opencv odometry: need 0 <= min_depth < max_depth, got "
                              f"{self.min_depth} / {self.max_depth}")
@@ -155,8 +160,8 @@ def run_cv_odometry(sequence, out: Path, cfg: CvOdometryConfig, progress: bool =
     Pose chaining: ``compute(src=current, dst=previous)`` returns Rt with ``Rt * p_src = p_dst``,
     i.e. T_{prev<-cur}; so T_c2w(cur) = T_c2w(prev) @ Rt. The first pose is the identity (the ATE
     alignment removes the gauge). A failed pair keeps the previous pose (and is counted).
-    OpenCV runs on one thread meanwhile (its setting is restored after), so that two runs on the
-    same frames give the same trajectory to the bit.
+    OpenCV runs on ``cfg.threads`` threads meanwhile (its setting is restored after); with one,
+    two runs on the same frames give the same trajectory to the bit.
     """
     import cv2
 
@@ -169,10 +174,11 @@ def run_cv_odometry(sequence, out: Path, cfg: CvOdometryConfig, progress: bool =
     reset_peak_rss()
     K = sequence.intrinsics.K
     odo = _make_odometry(cfg, K)
-    # one OpenCV thread: FastICP's parallel reduction sums in another order on every run, so
-    # two runs on the same frames differed by up to 1.8 cm (one thread is as fast here)
+    # one OpenCV thread by default: FastICP's parallel reduction sums in another order on every
+    # run, so two runs on the same frames differed by up to 1.8 cm
     threads = cv2.getNumThreads()
-    cv2.setNumThreads(1)
+    if cfg.threads > 0:
+        cv2.setNumThreads(cfg.threads)
     try:
         return _chain(sequence, out, cfg, odo, n, progress)
     finally:
