@@ -177,3 +177,34 @@ def test_an_image_folder_without_depth_runs_with_a_network_and_is_refused_withou
         SlamConfig(depth_model=str(model)), {**fast, "mono.threads": 1}), progress=False)
     assert res["metrics"]["completed"] and res["metrics"]["ate_error"] == "no ground truth"
     assert res["metrics"]["depth_alignment"]["frames"] == 3
+
+
+def test_a_video_runs_with_a_network(tmp_path):
+    """A phone video (here an MJPG .avi with its intrinsics beside it) and a depth network: the
+    frames come from the video, the depth from the network, every frame aligned and timed."""
+    import cv2
+
+    from mope.slam.api import run_slam
+    from mope.slam.config import SlamConfig, apply_overrides
+    from mope.synth import SynthConfig, generate
+
+    seq = generate(SynthConfig(out=tmp_path / "seq", scenario="static", frames=4, width=64,
+                               height=48, seed=0, progress=False))
+    video = tmp_path / "clip.avi"
+    wr = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 30, (64, 48))
+    assert wr.isOpened()
+    for p in sorted((seq / "rgb").iterdir()):
+        wr.write(cv2.imread(str(p)))
+    wr.release()
+    (tmp_path / "clip.avi.intrinsics.txt").write_text((seq / "intrinsics.txt").read_text())
+    model = export(Positive(), tmp_path / "m.onnx", (1, 3, 24, 32))
+    fast = {"semantic.kind": "none", "mapping.first_iterations": 5, "mapping.iterations": 2,
+            "mapping.final_max_iterations": 2, "mono.threads": 1}
+    res = run_slam(video, tmp_path / "run", apply_overrides(SlamConfig(depth_model=str(model)),
+                                                            fast), progress=False)
+    m, t = res["metrics"], res["timing"]
+    assert m["completed"] and m["frames"] == 4 and m["ate_error"] == "no ground truth"
+    assert m["depth_alignment"]["frames"] == 4 and m["depth_alignment"]["fallback_frames"] == 0
+    assert m["depth_alignment"]["network_ms_mean"] > 0 and t["ms_per_frame"]["depth"] > 0
+    assert len([ln for ln in (tmp_path / "run" / "traj_est.txt").read_text().splitlines()
+                if not ln.startswith("#")]) == 4
