@@ -138,7 +138,6 @@ def configs(a, data: Path, overrides: dict) -> dict:
 
 
 def run_one(a, scenario: str, seed: int, overrides: dict, warm: bool = False) -> dict:
-    from mope import eval as ev
     from mope.slam.api import finished_run, run_slam, warm_up
 
     data = sequence(a, scenario, seed)
@@ -156,11 +155,7 @@ def run_one(a, scenario: str, seed: int, overrides: dict, warm: bool = False) ->
         res = ((finished_run(data, run_dir, cfg) if a.keep_finished else None)
                or run_slam(data, run_dir, cfg, progress=not a.no_progress, overwrite=True))
         m, t = res["metrics"], res["timing"]
-        ate = ev.evaluate_trajectory(run_dir / "traj_est.txt", data / "groundtruth.txt",
-                                     align="sim3")
-        drift = ev.scale_drift(run_dir / "traj_est.txt", data / "groundtruth.txt")
-        out[name] = {"ate_sim3_m": ate["ate_rmse_m"], "sim3_scale": ate["scale"],
-                     "scale_drift": drift["scale_drift"], "ghost_psnr_db": m.get("ghost_psnr_db"),
+        out[name] = {**sim3_measures(data, run_dir), "ghost_psnr_db": m.get("ghost_psnr_db"),
                      "ms_per_frame": t["ms_per_frame"]["total"],
                      "depth_ms_per_frame": t["ms_per_frame"].get("depth"),
                      "cpu_ms_per_frame": t.get("cpu_ms_per_frame"),
@@ -173,20 +168,26 @@ def run_one(a, scenario: str, seed: int, overrides: dict, warm: bool = False) ->
     return out
 
 
+def sim3_measures(data: Path, run_dir: Path) -> dict:
+    """ATE after Sim(3) alignment, its scale and the scale drift of ``run_dir/traj_est.txt``
+    against ``data/groundtruth.txt``: what every row of the table is measured by."""
+    from mope import eval as ev
+
+    est, gt = run_dir / "traj_est.txt", data / "groundtruth.txt"
+    ate = ev.evaluate_trajectory(est, gt, align="sim3")
+    return {"ate_sim3_m": ate["ate_rmse_m"], "sim3_scale": ate["scale"],
+            "scale_drift": ev.scale_drift(est, gt)["scale_drift"]}
+
+
 def peer_row(data: Path, run_dir: Path, variant: str) -> dict:
     """One OpenCV odometry run (sensor depth) on ``data``, measured as the mope rows are: ATE
     after Sim(3) alignment and the scale drift of its trajectory, its ms per frame."""
-    from mope import eval as ev
     from mope.bench.odometry_cv import CvOdometryConfig, run_cv_odometry
     from mope.data import open_sequence
 
     run_cv_odometry(open_sequence(data), run_dir, CvOdometryConfig(variant=variant))
     timing = json.loads((run_dir / "timing.json").read_text())
-    ate = ev.evaluate_trajectory(run_dir / "traj_est.txt", data / "groundtruth.txt",
-                                 align="sim3")
-    drift = ev.scale_drift(run_dir / "traj_est.txt", data / "groundtruth.txt")
-    return {"ate_sim3_m": ate["ate_rmse_m"], "sim3_scale": ate["scale"],
-            "scale_drift": drift["scale_drift"], "ghost_psnr_db": None,
+    return {**sim3_measures(data, run_dir), "ghost_psnr_db": None,
             "ms_per_frame": timing["ms_per_frame"]["total"], "depth_ms_per_frame": None,
             "cpu_ms_per_frame": timing.get("cpu_ms_per_frame"), "num_gaussians": None,
             "lost_frames": None, "depth_alignment": None}
