@@ -137,6 +137,19 @@ def test_monocular_runs_insert_with_the_mono_behind_tolerance():
     assert mapping_settings(keep).insert_behind_rel == 0.04
 
 
+def test_monocular_runs_map_with_the_mono_colour_share():
+    rgbd = preset_config("mope", {"mapping.color_depth_mix": 0.6})
+    assert mapping_settings(rgbd).color_depth_mix == 0.6
+    mono = apply_overrides(rgbd, {"depth_prior_kind": "relative"})
+    assert mapping_settings(mono).color_depth_mix == mono.mono.color_depth_mix == 0.8
+    assert mono.mapping.color_depth_mix == 0.6  # the config keeps what was given
+    assert mapping_settings(mono).insert_behind_rel == mono.mono.insert_behind_rel
+    keep = apply_overrides(mono, {"mono.color_depth_mix": None, "mono.insert_behind_rel": None})
+    assert mapping_settings(keep) == keep.mapping
+    with pytest.raises(ConfigError, match="color_depth_mix"):
+        apply_overrides(mono, {"mono.color_depth_mix": 1.5})
+
+
 def test_mope_run_starts_from_the_preset_then_the_file_then_the_flags(tmp_path):
     from mope.slam.cli import _parse_run
 
@@ -193,12 +206,14 @@ def test_the_system_tracks_and_maps_with_the_mono_settings_and_keeps_the_config_
     cfg = preset_config("memoryless", {"depth_prior_kind": "relative", "semantic.kind": "none",
                                        "uncertainty.extractor": "handcrafted",
                                        "mono.tracking_depth_weight": 0.25,
-                                       "mono.insert_behind_rel": 0.3})
+                                       "mono.insert_behind_rel": 0.3,
+                                       "mono.color_depth_mix": 0.7})
     system = System(cfg, Intrinsics(60.0, 60.0, 32.0, 24.0, 64, 48), device="cpu")
     try:
         assert system.tracker.cfg.depth_weight == 0.25
         assert system.mapper.cfg.insert_behind_rel == 0.3
         assert system.cfg.mapping.insert_behind_rel == 0.05
+        assert system.mapper.cfg.color_depth_mix == 0.7 and system.cfg.mapping.color_depth_mix == 0.5
         assert system.mapper.tracking.depth_weight == 0.25  # pose refinement aligns the same way
         assert system.cfg == cfg and system.cfg.tracking.depth_weight == 1.0
         assert system.cfg.permanence.memoryless and system.semantic is None

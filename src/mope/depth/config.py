@@ -49,6 +49,8 @@ class MonoDepthConfig:
     """Metric models: fit a per-frame scale (no shift) to the map; off: the output as is."""
     insert_behind_rel: float | None = 0.15
     """Monocular runs: insert where the map lies over this fraction of D_t behind (None: mapping's)."""
+    color_depth_mix: float | None = 0.8
+    """Monocular runs: the mapping loss's alpha, the colour's share (None: mapping.color_depth_mix)."""
 
     def __post_init__(self) -> None:
         from mope.errors import FLAG, Rule, check_fields, count, num
@@ -73,4 +75,4 @@ class MonoDepthConfig:
             "align_max_pixels": count(100, 10_000_000), "min_pixels": count(3, 10_000_000),
             "disagree_rel": num(0), "max_depth": num(0, lo_open=True),
             "tracking_depth_weight": num(0, none=True), "metric_refine_scale": FLAG,
-            "insert_behind_rel": num(0, none=True)})
+            "insert_behind_rel": num(0, none=True), "color_depth_mix": num(0, 1, none=True)})

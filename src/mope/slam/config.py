@@ -19,7 +19,7 @@ A config carries the name of its preset (``SlamConfig.preset``; build configs wi
 reading it back (``load_config``) refuses a file whose preset no longer gives those values.
 No setting is derived from another inside the config; the two rules that pick between two
 fields are ``tracking_settings`` and ``mapping_settings`` (monocular depth:
-``mono.tracking_depth_weight``, ``mono.insert_behind_rel``).
+``mono.tracking_depth_weight``, ``mono.insert_behind_rel``, ``mono.color_depth_mix``).
 """
 
 from __future__ import annotations
@@ -439,14 +439,21 @@ def tracking_settings(cfg: SlamConfig) -> TrackingConfig:
 
 
 def mapping_settings(cfg: SlamConfig) -> MappingConfig:
-    """The mapper's settings of a run: ``cfg.mapping``, except that on monocular depth the
-    behind-surface insertion tolerance is ``mono.insert_behind_rel`` unless that is None (a
-    network's depth is off the map by several percent per frame, so the sensor's tolerance
-    would stack a new Gaussian in front of the surface wherever it errs). Both fields stay as
-    given in the config."""
-    if is_monocular(cfg) and cfg.mono.insert_behind_rel is not None:
-        return dataclasses.replace(cfg.mapping, insert_behind_rel=cfg.mono.insert_behind_rel)
-    return cfg.mapping
+    """The mapper's settings of a run: ``cfg.mapping``, except on monocular depth, where each
+    of ``mono.insert_behind_rel`` and ``mono.color_depth_mix`` replaces its ``mapping`` field
+    unless it is None. A network's depth is off the map by several percent per frame, so the
+    sensor's insertion tolerance would stack a new Gaussian in front of the surface wherever it
+    errs; and its depth is aligned to the map itself, so a depth loss as strong as a sensor's
+    holds the map to its own drift, which the colour's multi-view consistency corrects. The
+    config keeps every field as given."""
+    if not is_monocular(cfg):
+        return cfg.mapping
+    m, out = cfg.mono, {}
+    if m.insert_behind_rel is not None:
+        out["insert_behind_rel"] = m.insert_behind_rel
+    if m.color_depth_mix is not None:
+        out["color_depth_mix"] = m.color_depth_mix
+    return dataclasses.replace(cfg.mapping, **out)
 
 
 def is_monocular(cfg: SlamConfig) -> bool:
