@@ -82,6 +82,14 @@ def test_reads_a_run_and_its_sequence(load_script, tmp_path):
         assert r[end]["max"] == pytest.approx(want.max(), abs=0.01)
         assert r[end]["median"] == pytest.approx(np.median(want), abs=0.01)
 
+    # a shift error d_f instead: aligned = 1.2 (1 / D + d_f) moves the far end more (the 10th
+    # percentile of the true inverse depth is "far")
+    d = np.array([0.0, 0.004, -0.004, 0.008, 0.0, 0.0, 0.004, 0.0])
+    (run / "metrics.json").write_text(json.dumps(
+        {"depth_alignment": {"s": [1.2 / 1.8] * n, "t": (1.2 * d).tolist()}}))
+    r = aj.alignment_jitter(tmp_path, run, tmp_path / "prior", tmp_path / "truth")
+    assert r["far"]["max"] > 1.5 * r["near"]["max"]
+
     (run / "metrics.json").write_text(json.dumps({"ate_rmse_m": 0.01}))
     with pytest.raises(SystemExit, match="no per-frame depth_alignment"):
         aj.alignment_jitter(tmp_path, run, tmp_path / "prior", tmp_path / "truth")

@@ -443,9 +443,10 @@ def mapping_settings(cfg: SlamConfig) -> MappingConfig:
     of ``mono.insert_behind_rel`` and ``mono.color_depth_mix`` replaces its ``mapping`` field
     unless it is None. A network's depth is off the map by several percent per frame, so the
     sensor's insertion tolerance would stack a new Gaussian in front of the surface wherever it
-    errs; and its depth is aligned to the map itself, so a depth loss as strong as a sensor's
-    holds the map to its own drift, which the colour's multi-view consistency corrects. The
-    config keeps every field as given."""
+    errs; and a relative network's depth is aligned to the map itself, so a depth loss as
+    strong as a sensor's holds the map to its own drift, which the colour's multi-view
+    consistency corrects (metric networks get the same share). The config keeps every field
+    as given."""
     if not is_monocular(cfg):
         return cfg.mapping
     m, out = cfg.mono, {}
