@@ -401,3 +401,42 @@ def test_bad_options(tmp_path):
         open_sequence(root, depth_source="lidar")
     with pytest.raises(TypeError, match="unknown option"):
         open_sequence(root, strde=2)
+
+
+def test_field_of_view_camera(tmp_path):
+    """'fov DEGREES': fx = fy = (w / 2) / tan(hfov / 2) for the first frame's size, centre
+    principal point; a 90 degree lens on 32 px is f = 16 exactly, and a pixel at the image's
+    edge column then sees 45 degrees off axis."""
+    from mope.data.camera import camera_from_fov, parse_fov
+    assert parse_fov("fov 90") == parse_fov("HFOV=90") == parse_fov("fov:90deg") == 90.0
+    assert parse_fov("fr3") is None and parse_fov("525 525 319.5 239.5 640 480") is None
+    k = camera_from_fov(60.0, 640, 480).intrinsics
+    assert abs(k.fx - 320 / np.tan(np.pi / 6)) < 1e-9 and k.fy == k.fx
+    assert (k.cx, k.cy, k.width, k.height) == (320.0, 240.0, 640, 480)
+    u_edge = k.fx * np.tan(np.radians(30.0)) + k.cx   # a ray 30 degrees right of the axis
+    assert abs(u_edge - 640) < 1e-9
+    for bad in ("fov 10", "fov 179", "fov -5"):
+        with pytest.raises(DataError, match="field of view"):
+            parse_fov(bad)
+
+    path = tmp_path / "clip.avi"   # a video: the size comes from its first frame
+    wr = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 15, (32, 24))
+    for i in range(3):
+        wr.write(np.full((24, 32, 3), 40 * i + 20, np.uint8))
+    wr.release()
+    seq = open_sequence(path, intrinsics="fov 90")
+    k = seq.camera.intrinsics
+    np.testing.assert_allclose([k.fx, k.fy, k.cx, k.cy], [16, 16, 16, 12], atol=1e-12)
+    assert (k.width, k.height) == (32, 24)
+    assert seq.camera.distortion is None
+    assert abs(seq[2].rgb.mean() * 255 - 100) < 3   # frame 0 read for the size; later ones intact
+    assert abs(seq[0].rgb.mean() * 255 - 20) < 3
+
+    root = tmp_path / "imgs"   # an image folder: the size of its first image
+    for i in range(2):
+        _png(root / f"{i:04d}.png", np.full((20, 30, 3), 100, np.uint8))
+    k = open_sequence(root, intrinsics="fov 90").camera.intrinsics
+    np.testing.assert_allclose([k.fx, k.cx, k.cy], [15, 15, 10], atol=1e-12)
+    assert (k.width, k.height) == (30, 20)
+    with pytest.raises(DataError, match="fov DEGREES"):
+        open_sequence(root)   # the hint of the no-intrinsics error names the new form

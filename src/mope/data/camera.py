@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import re
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -167,9 +167,40 @@ def camera_from_values(vals: Sequence[float], source: str = "intrinsics") -> Cam
 
 #: How to give a camera (the message of every "no intrinsics" error).
 INTRINSICS_HINT = ("give them with mope run --intrinsics FILE | PRESET | 'fx fy cx cy width height' "
-                   f"(presets: {', '.join(PRESETS)}; intrinsics= in Python), or put an "
-                   "intrinsics.txt holding the line 'fx fy cx cy width height [k1 k2 p1 p2 [k3]]' "
-                   "in the folder")
+                   f"| 'fov DEGREES' (presets: {', '.join(PRESETS)}; intrinsics= in Python), or "
+                   "put an intrinsics.txt holding the line 'fx fy cx cy width height [k1 k2 p1 p2 "
+                   "[k3]]' in the folder")
+
+#: Horizontal fields of view (degrees) that ``'fov DEGREES'`` accepts: a pinhole model without
+#: distortion is a poor description of wider lenses, and narrower ones are telephoto.
+FOV_RANGE = (20.0, 150.0)
+_FOV = re.compile(r"^\s*h?fov\s*[=:]?\s*([-+0-9.eE]+)\s*(?:deg|degrees?)?\s*$", re.IGNORECASE)
+
+
+def parse_fov(text: str) -> float | None:
+    """The degrees of ``'fov 70'`` / ``'hfov=70'`` / ``'fov:70deg'``, or None when ``text`` is
+    not a field of view. A number outside :data:`FOV_RANGE` raises DataError."""
+    m = _FOV.match(text)
+    if m is None:
+        return None
+    try:
+        deg = float(m.group(1))
+    except ValueError:
+        raise DataError(f"intrinsics {text!r}: the field of view is not a number") from None
+    lo, hi = FOV_RANGE
+    if not lo <= deg <= hi:
+        raise DataError(f"intrinsics {text!r}: a horizontal field of view of {deg:g} degrees is "
+                        f"outside {lo:g}..{hi:g} (a phone's main camera films at about 60-70)")
+    return deg
+
+
+def camera_from_fov(hfov_deg: float, width: int, height: int, source: str = "") -> CameraModel:
+    """Pinhole camera of a horizontal field of view: fx = fy = (width / 2) / tan(hfov / 2),
+    the principal point at the image centre (width / 2, height / 2), square pixels, no
+    distortion. A stand-in for a calibration, for footage whose camera nobody measured."""
+    f = 0.5 * width / np.tan(np.radians(hfov_deg) / 2)
+    return CameraModel(Intrinsics(float(f), float(f), width / 2, height / 2, int(width),
+                                  int(height)), None, source or f"fov {hfov_deg:g}")
 
 
 def _numbers(text: str) -> list[float] | None:
@@ -183,16 +214,31 @@ def _numbers(text: str) -> list[float] | None:
 
 
 def resolve_camera(intrinsics, *, folder: Path | None = None, distortion=None,
-                   guess_from_name: bool = True) -> CameraModel:
+                   guess_from_name: bool = True,
+                   image_size: Callable[[], tuple[int, int]] | None = None) -> CameraModel:
     """The camera of a sequence.
 
     Order: the ``intrinsics`` argument (a preset name, a path to an intrinsics file, an
-    :class:`Intrinsics`, a :class:`CameraModel`, or ``[fx, fy, cx, cy, w, h, *dist]``), else
+    :class:`Intrinsics`, a :class:`CameraModel`, ``[fx, fy, cx, cy, w, h, *dist]``, or
+    ``'fov DEGREES'``, a horizontal field of view, see :func:`camera_from_fov`), else
     ``folder/intrinsics.txt``, else a preset guessed from the folder name (TUM-like sequences only).
-    ``distortion`` (if given) replaces the distortion coefficients. Raises DataError if none applies.
+    ``distortion`` (if given) replaces the distortion coefficients. ``image_size`` returns the
+    stored images' (width, height); only a field of view needs it. Raises DataError if none
+    applies.
     """
     cam: CameraModel | None = None
-    if intrinsics is not None:
+    fov = parse_fov(intrinsics) if isinstance(intrinsics, str) else None
+    if fov is not None:
+        if image_size is None:
+            raise DataError(f"intrinsics {intrinsics!r}: a field of view needs the image size, "
+                            f"which this input does not give; give 'fx fy cx cy width height'")
+        w, h = image_size()
+        cam = camera_from_fov(fov, w, h)
+        k = cam.intrinsics
+        print(f"mope: camera from a {fov:g} degree horizontal field of view: fx = fy = "
+              f"{k.fx:.1f} px, principal point at the centre of the {w}x{h} images, no "
+              f"distortion (a calibration is better)", file=sys.stderr)
+    elif intrinsics is not None:
         if isinstance(intrinsics, CameraModel):
             cam = intrinsics
         elif isinstance(intrinsics, Intrinsics):

@@ -333,6 +333,12 @@ def _transform(camera, resize, crop, undistort, undistort_depth) -> ImageTransfo
                           undistort_depth=undistort_depth)
 
 
+def _image_size(path: Path) -> tuple[int, int]:
+    """(width, height) of a colour image file (decoded: OpenCV reads no header alone)."""
+    h, w = read_rgb_u8(path).shape[:2]
+    return w, h
+
+
 def _attach_depth_prior(depth_prior, stems, selected):
     """Depth-prior files for the selected frames, or None."""
     if depth_prior is None:
@@ -373,7 +379,8 @@ def open_tum(root: Path, *, stride: int = 1, start: int = 0, max_frames: int | N
     rgb_ts, rgb_rows = read_tum_list(root / "rgb.txt")
     if len(rgb_ts) == 0:
         raise DataError(f"{root / 'rgb.txt'}: empty sequence (no frames listed)")
-    camera = resolve_camera(intrinsics, folder=root, distortion=distortion)
+    camera = resolve_camera(intrinsics, folder=root, distortion=distortion,
+                            image_size=lambda: _image_size(root / rgb_rows[0][0]))
     if depth_source not in ("sensor", "prior"):
         raise DataError(f"depth_source must be 'sensor' or 'prior', got {depth_source!r}")
     if depth_source == "prior":
@@ -489,7 +496,8 @@ def open_image_folder(folder: Path, *, pattern: str | None = None, kind: str = "
     files = sorted((p for p in files if p.is_file()), key=lambda p: natural_key(p.name))
     if not files:
         raise DataError(f"{folder}: empty sequence (no {pattern or 'png/jpg'} images)")
-    camera = resolve_camera(intrinsics, folder=root, distortion=distortion, guess_from_name=False)
+    camera = resolve_camera(intrinsics, folder=root, distortion=distortion, guess_from_name=False,
+                            image_size=lambda: _image_size(files[0]))
     fps = DEFAULT_FPS if fps is None else float(fps)
     if not fps > 0:
         raise DataError(f"fps must be positive, got {fps}")
@@ -523,11 +531,12 @@ def open_video(path: Path, *, stride: int = 1, start: int = 0, max_frames: int |
                 break
     if intrinsics is None:
         raise DataError(f"no intrinsics for {path}: give them with mope run --intrinsics "
-                        f"FILE | PRESET | 'fx fy cx cy width height' (intrinsics= in Python), or "
-                        f"write {path.name}.intrinsics.txt or intrinsics.txt next to the video "
-                        f"('fx fy cx cy width height [k1 k2 p1 p2 [k3]]')")
-    camera = resolve_camera(intrinsics, distortion=distortion)
+                        f"FILE | PRESET | 'fx fy cx cy width height' | 'fov DEGREES' (intrinsics= "
+                        f"in Python), or write {path.name}.intrinsics.txt or intrinsics.txt next "
+                        f"to the video ('fx fy cx cy width height [k1 k2 p1 p2 [k3]]')")
     source = VideoFrames(path)
+    camera = resolve_camera(intrinsics, distortion=distortion,
+                            image_size=lambda: source.read(0).shape[1::-1])
     fps = source.fps if fps is None else float(fps)
     if not fps > 0:
         raise DataError(f"fps must be positive, got {fps}")

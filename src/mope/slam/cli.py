@@ -222,8 +222,9 @@ def _doc(name: str) -> str:
             "progress": "Show a progress bar.",
             "intrinsics": "Camera of an image folder or video (or to override a folder's): an "
                           "intrinsics file ('fx fy cx cy width height [k1 k2 p1 p2 [k3]]'), a "
-                          "preset (fr1 fr2 fr3 bonn mocap) or the values, e.g. "
-                          "--intrinsics '525 525 319.5 239.5 640 480'.",
+                          "preset (fr1 fr2 fr3 bonn mocap), the values, e.g. "
+                          "--intrinsics '525 525 319.5 239.5 640 480', or, for footage nobody "
+                          "calibrated, a horizontal field of view: --intrinsics 'fov 70'.",
             "fps": "Frame rate of an image folder or video, for its timestamps "
                    "(default: the video's own, 30 for image folders).",
             "verbose": "Show the native log lines of the person prior's runtime (TFLite / absl), "
