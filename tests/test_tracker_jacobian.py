@@ -62,3 +62,33 @@ def test_jacobian_matches_finite_differences(residual):
         an = J[both, k]
         scale = float(an.abs().max()) + 1e-12
         assert float((fd - an).abs().max()) < 1e-5 * scale + 1e-6, (residual, k)
+
+
+def test_keyframe_residuals_through_the_adjoint_match_finite_differences():
+    """The keyframe term is linearised in the keyframe's camera and carried to the render's
+    increment by ``adjoint8``: J(A T) Ad(A) must be the derivative of the residual at
+    A exp(xi) T."""
+    from mope.slam.tracker import adjoint8
+
+    r_depth, u, v = _plane_render(torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64), 2.0)
+    r_gray = 0.3 + 0.004 * u + 0.003 * v
+    cfg = TrackingConfig(pyramid_levels=1, depth_residual="depth", robust_scale=1e6)
+    f = torch.float64
+    lvl = _build_pyramid(r_gray.to(f), r_depth.to(f), torch.ones(H, W, dtype=f), r_gray.to(f),
+                         r_depth.to(f), torch.ones(H, W, dtype=f), K, cfg)[0]
+    A = se3_exp(torch.tensor([0.03, 0.01, -0.02, 0.02, -0.01, 0.03], dtype=f))
+    T = se3_exp(torch.tensor([0.01, -0.005, 0.02, 0.004, -0.003, 0.002], dtype=f))
+    ab = torch.tensor([1.0, 0.0], dtype=f)
+    J, r, w, _ = _residuals(lvl, A @ T, ab, cfg)
+    J = J @ adjoint8(A)
+    eps = 1e-6
+    for k in range(6):
+        e = torch.zeros(6, dtype=f)
+        e[k] = eps
+        rp = _residuals(lvl, A @ se3_exp(e) @ T, ab, cfg)
+        rm = _residuals(lvl, A @ se3_exp(-e) @ T, ab, cfg)
+        both = (w > 0) & (rp[2] > 0) & (rm[2] > 0)
+        assert int(both.sum()) > 0.3 * r.numel()
+        fd = (rp[1] - rm[1])[both] / (2 * eps)
+        an = J[both, k]
+        assert float((fd - an).abs().max()) < 1e-5 * (float(an.abs().max()) + 1e-12) + 1e-6, k

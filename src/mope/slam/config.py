@@ -91,6 +91,8 @@ class TrackingConfig:
     """No depth residual where the render depth changes by more than this fraction per pixel."""
     depth_weight: float = 1.0
     """lambda_D: weight of the depth term relative to the photometric term."""
+    keyframe_weight: float = 0.0
+    """Weight of the residuals against the last keyframe's own image and depth (0: map only)."""
     robust_kernel: Literal["cauchy", "huber"] = "cauchy"
     """IRLS weight of a normalised residual r: "cauchy" 1 / (1 + (r/k)^2), "huber" min(1, k/|r|)."""
     robust_scale: float = 2.0
@@ -130,6 +132,7 @@ class TrackingConfig:
                                f"a non-empty list of integers in [0, {MAX_ITERATIONS}], not all 0"),
             "sigma_photo": num(0, lo_open=True), "sigma_depth": num(0, lo_open=True),
             "depth_edge_rel": num(0, lo_open=True), "depth_weight": num(0),
+            "keyframe_weight": num(0),
             "robust_kernel": choice("cauchy", "huber"), "robust_scale": num(0, lo_open=True),
             "depth_residual": choice("point_to_plane", "depth"),
             "alpha_valid": num(0, 1, hi_open=True), "lm_damping": num(0), "exposure": FLAG,

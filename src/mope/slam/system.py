@@ -37,7 +37,7 @@ from mope.slam.gaussians import EmptyRender, GaussianMap, render_map
 from mope.slam.keyframes import Keyframe, KeyframeDecision, KeyframeManager, decide_keyframe
 from mope.slam.mapper import Mapper
 from mope.slam.prefetch import Prefetch, lower_priority, thread_ids
-from mope.slam.tracker import Tracker, TrackingState, TrackResult
+from mope.slam.tracker import KeyframeReference, Tracker, TrackingState, TrackResult, to_gray
 
 STAGES = ("depth", "uncertainty", "filter", "tracking", "mapping", "total")
 
@@ -430,7 +430,7 @@ class System:
             c, r = self.cam.track, s.render
             weight_t = _resize(s.weight, c.hw)
             track = self.tracker.track(s.rgb_t, s.depth_t, weight_t, r.color, r.depth, r.alpha,
-                                       c.K, s.pose_pred)
+                                       c.K, s.pose_pred, self._keyframe_reference(s.pose_pred))
             if track.high_residual and self.motion.last is not None:
                 track = self._retry_from_last_pose(s.rgb_t, s.depth_t, weight_t, track)
             self.tracker.commit(track)
@@ -550,6 +550,20 @@ class System:
         return (semantic_evidence(q, pc.sem_floor, pc.sem_threshold),
                 person_mask(q, self.cfg.semantic.mask_threshold))
 
+    def _keyframe_reference(self, pose_ref: Tensor) -> KeyframeReference | None:
+        """The last keyframe as the tracker's second reference (``tracking.keyframe_weight``):
+        its image, its depth where its posterior says static, at the tracking resolution."""
+        kf = self.keyframes.last
+        if kf is None or self.cfg.tracking.keyframe_weight <= 0:
+            return None
+        hw = self.cam.track.hw
+        rgb, depth = (kf.rgb, kf.depth) if tuple(kf.depth.shape) == tuple(hw) else \
+            _resized(kf.rgb, kf.depth, hw)
+        p = _resize(kf.p, hw)
+        valid = (depth > 0) & (p < self.cfg.permanence.tau_ins)
+        ref_to_kf = torch.linalg.inv(kf.pose_c2w.to(torch.float64)) @ pose_ref.to(torch.float64)
+        return KeyframeReference(to_gray(rgb), depth, valid, ref_to_kf.to(self.device))
+
     def _retry_from_last_pose(self, rgb: Tensor, depth: Tensor, weight: Tensor,
                               first: TrackResult) -> TrackResult:
         """Divergence check by a second hypothesis: align again from the last pose (zero motion
@@ -559,7 +573,8 @@ class System:
         last = self.motion.last.to(self.device)
         c = self.cam.track
         r = render_map(self.map, last, c.K, c.w, c.h, self.backend)
-        second = self.tracker.track(rgb, depth, weight, r.color, r.depth, r.alpha, c.K, last)
+        second = self.tracker.track(rgb, depth, weight, r.color, r.depth, r.alpha, c.K, last,
+                                    self._keyframe_reference(last))
         if not second.lost and second.residual < first.residual:
             second.reason = f"retried from the last pose ({first.reason})"
             return second

@@ -297,12 +297,44 @@ def _solve(Hn: Tensor, gn: Tensor, ab: Tensor, lam: float, cfg: TrackingConfig) 
     return delta if bool(torch.isfinite(delta).all()) else None
 
 
+@dataclass
+class KeyframeReference:
+    """The last keyframe's own image as a second reference of the alignment (its colour in the
+    map's brightness, its measured depth), beside the map's render.
+
+    gray, depth (H,W) at the tracking resolution (depth 0 = invalid); valid (H,W) bool: pixels
+    that may be compared (depth, and static in the keyframe's posterior); ref_to_kf (4,4):
+    render-camera -> keyframe-camera, inv(T_kf) T_ref.
+    """
+
+    gray: Tensor
+    depth: Tensor
+    valid: Tensor
+    ref_to_kf: Tensor
+
+
+def adjoint8(A: Tensor) -> Tensor:
+    """(8,8): the SE(3) adjoint of A (4,4) on the pose block, ordered (v, omega) as the
+    tracker's increments, and the identity on the exposure (a, b). A exp(xi) = exp(Ad xi) A,
+    so a residual's Jacobian J wrt the left increment of A T is J Ad wrt that of T."""
+    R, t = A[:3, :3], A[:3, 3]
+    tx = torch.zeros(3, 3, dtype=A.dtype, device=A.device)
+    tx[0, 1], tx[0, 2], tx[1, 2] = -t[2], t[1], -t[0]
+    tx = tx - tx.T
+    Ad = torch.eye(8, dtype=A.dtype, device=A.device)
+    Ad[:3, :3], Ad[:3, 3:6], Ad[3:6, 3:6] = R, tx @ R, R
+    return Ad
+
+
 def align(gray: Tensor, depth: Tensor, weight: Tensor, r_gray: Tensor, r_depth: Tensor,
-          r_alpha: Tensor, K: Tensor, cfg: TrackingConfig) -> tuple[Tensor, Tensor, dict]:
+          r_alpha: Tensor, K: Tensor, cfg: TrackingConfig,
+          keyframe: KeyframeReference | None = None) -> tuple[Tensor, Tensor, dict]:
     """Dense alignment of the current frame to a render.
 
     Args: gray, depth, weight (H,W) current frame (depth 0 = invalid; weight = (1-p) w);
-    r_gray, r_depth, r_alpha (H,W) render at the reference pose; K (3,3) at (H,W).
+    r_gray, r_depth, r_alpha (H,W) render at the reference pose; K (3,3) at (H,W); keyframe:
+    a second reference whose residuals, weighted by ``cfg.keyframe_weight``, enter the same
+    normal equations (through ``adjoint8``), or None.
     Returns: T (4,4) float64 current-camera -> render-camera, (a, b) exposure, info dict
     (chi2 = weighted mean squared normalised residual, valid = #valid residual pixels at the
     finest level, iterations).
@@ -314,13 +346,31 @@ def align(gray: Tensor, depth: Tensor, weight: Tensor, r_gray: Tensor, r_depth: 
     depth = torch.where((depth > 0) & (depth < cfg.depth_max), depth, torch.zeros_like(depth))
     levels = _build_pyramid(gray.to(f32), depth.to(f32), weight.to(f32), r_gray.to(f32),
                             r_depth.to(f32), r_alpha.to(f32), K.to(dev, f32), cfg)
+    if keyframe is not None and cfg.keyframe_weight > 0:
+        kd = torch.where(keyframe.valid, keyframe.depth.detach(), torch.zeros_like(depth))
+        kf_levels = _build_pyramid(gray.to(f32), depth.to(f32), weight.to(f32) *
+                                   cfg.keyframe_weight, keyframe.gray.detach().to(f32),
+                                   kd.to(f32), keyframe.valid.to(f32), K.to(dev, f32), cfg)
+        A = keyframe.ref_to_kf.to(dev, torch.float64)
+        Ad = adjoint8(A)
+
+        def equations(li: int, T: Tensor, ab: Tensor):
+            ne, ne_k = _normal_equations(levels[li], T, ab, cfg), \
+                _normal_equations(kf_levels[li], (A @ T.double()).to(f32), ab, cfg)
+            if ne is None or ne_k is None:
+                return ne if ne_k is None else None
+            Hk, gk = Ad.T @ ne_k[0] @ Ad, Ad.T @ ne_k[1]
+            return ne[0] + Hk, ne[1] + gk, ne[2] + ne_k[2], ne[3] + ne_k[3], ne[4]
+    else:
+        def equations(li: int, T: Tensor, ab: Tensor):
+            return _normal_equations(levels[li], T, ab, cfg)
     T = torch.eye(4, dtype=torch.float64, device=dev)
     ab = torch.tensor([1.0, 0.0], dtype=torch.float64, device=dev)
     iters = list(cfg.iterations)[-len(levels):] if len(levels) <= len(cfg.iterations) else \
         [cfg.iterations[0]] * (len(levels) - len(cfg.iterations)) + list(cfg.iterations)
     total_it = 0
-    for li, lvl in enumerate(levels):
-        ne = _normal_equations(lvl, T.to(f32), ab.to(f32), cfg)
+    for li in range(len(levels)):
+        ne = equations(li, T.to(f32), ab.to(f32))
         lam = cfg.lm_damping
         for _ in range(iters[li]):
             if ne is None:
@@ -333,7 +383,7 @@ def align(gray: Tensor, depth: Tensor, weight: Tensor, r_gray: Tensor, r_depth: 
                 break
             T_new = se3_exp(delta[:6]) @ T
             ab_new = ab + delta[6:]
-            ne_new = _normal_equations(lvl, T_new.to(f32), ab_new.to(f32), cfg)
+            ne_new = equations(li, T_new.to(f32), ab_new.to(f32))
             total_it += 1
             # Levenberg-Marquardt: accept only steps that lower the mean weighted residual
             if ne_new is not None and ne_new[3] > 0 and ne_new[2] / ne_new[3] <= chi2 / wsum:
@@ -346,7 +396,7 @@ def align(gray: Tensor, depth: Tensor, weight: Tensor, r_gray: Tensor, r_depth: 
                 if lam > 1e4:
                     break
     # final residual at the finest level
-    ne = _normal_equations(levels[-1], T.to(f32), ab.to(f32), cfg)
+    ne = _normal_equations(levels[-1], T.to(f32), ab.to(f32), cfg)  # the map's alone
     info = {"chi2": float("inf"), "valid": 0, "iterations": total_it}
     if ne is not None:
         _, _, chi2, wsum, n_valid = ne
@@ -363,8 +413,8 @@ class Tracker:
         self.consecutive_lost = 0
 
     def track(self, rgb: Tensor, depth: Tensor, weight: Tensor, render_rgb: Tensor,
-              render_depth: Tensor, render_alpha: Tensor, K: Tensor, pose_pred_c2w: Tensor
-              ) -> TrackResult:
+              render_depth: Tensor, render_alpha: Tensor, K: Tensor, pose_pred_c2w: Tensor,
+              keyframe: KeyframeReference | None = None) -> TrackResult:
         """Track frame t against the render at the predicted pose. rgb (H,W,3), depth (H,W),
         weight (H,W) = (1-p_t) w_t, render_* at ``pose_pred_c2w`` (4,4). Divergence (non-finite
         solution, too few valid pixels, pose jump) returns the prediction with ``lost=True``;
@@ -377,7 +427,7 @@ class Tracker:
         r_rgb = torch.where(a[..., None] > 1e-3, render_rgb.detach() / a.clamp_min(1e-3)[..., None],
                             torch.zeros_like(render_rgb))
         T, ab, info = align(to_gray(rgb), depth, weight, to_gray(r_rgb.clamp(0, 1)), render_depth,
-                            render_alpha, K, cfg)
+                            render_alpha, K, cfg, keyframe)
         pose = pose_pred_c2w.to(torch.float64) @ T
         H, W = depth.shape
         frac = info["valid"] / float(H * W)

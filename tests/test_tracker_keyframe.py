@@ -1,0 +1,62 @@
+"""The tracker's second reference, the last keyframe's own image: on a textured plane seen
+from three poses (the frame, the map's render at a predicted pose, the keyframe elsewhere), the
+alignment must find the frame's true pose through the keyframe alone, and pull a biased map's
+optimum back toward the truth when both are used."""
+
+from __future__ import annotations
+
+import torch
+
+from mope.geometry import se3_exp
+from mope.slam.config import TrackingConfig
+from mope.slam.tracker import KeyframeReference, align
+
+H, W = 96, 128
+K = torch.tensor([[110.0, 0, 64.0], [0, 110.0, 48.0], [0, 0, 1.0]], dtype=torch.float64)
+N = torch.tensor([0.2, -0.15, -1.0], dtype=torch.float64)
+N = N / N.norm()   # plane n . X = d in the world (the frame-0 camera), facing the cameras
+D_PLANE = -2.0
+
+
+def _view(c2w: torch.Tensor, shift_x: float = 0.0):
+    """Gray (H,W) and depth (H,W) of the plane from camera pose c2w; its texture is fixed on
+    the plane in world x, y (``shift_x`` moves the texture on the surface: a biased map)."""
+    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float64) + 0.5,
+                          torch.arange(W, dtype=torch.float64) + 0.5, indexing="ij")
+    ray = torch.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], torch.ones_like(u)], -1)
+    R, o = c2w[:3, :3], c2w[:3, 3]
+    dirs = ray @ R.T
+    lam = (D_PLANE - N @ o) / (dirs @ N)       # depth along the camera's z (ray z = 1)
+    X = o + lam[..., None] * dirs
+    x, y = X[..., 0] - shift_x, X[..., 1]
+    gray = 0.5 + 0.15 * torch.sin(9 * x) * torch.cos(7 * y) + 0.1 * torch.sin(4 * x + 5 * y)
+    return gray.float(), lam.float()
+
+
+def _track(keyframe_weight: float, map_shift: float) -> float:
+    """Position error (mm) of the tracked frame."""
+    cur = se3_exp(torch.tensor([0.02, -0.01, 0.015, 0.01, -0.02, 0.005], dtype=torch.float64))
+    ref = se3_exp(torch.tensor([0.024, -0.006, 0.01, 0.012, -0.017, 0.004], dtype=torch.float64))
+    kf = se3_exp(torch.tensor([-0.03, 0.02, -0.01, -0.01, 0.015, -0.01], dtype=torch.float64))
+    g, d = _view(cur)
+    rg, rd = _view(ref, map_shift)
+    kg, kd = _view(kf)
+    cfg = TrackingConfig(keyframe_weight=keyframe_weight, iterations=(30, 20, 20),
+                         convergence_eps=1e-9)
+    keyframe = KeyframeReference(kg, kd, kd > 0, torch.linalg.inv(kf) @ ref)
+    T, _, _ = align(g, d, torch.ones(H, W), rg, rd, torch.ones(H, W), K.float(), cfg, keyframe)
+    est = ref @ T
+    return 1000 * float((est[:3, 3] - cur[:3, 3]).norm())
+
+
+def test_the_keyframe_term_recovers_the_pose_and_corrects_a_biased_map():
+    exact_map = _track(0.0, 0.0)
+    assert exact_map < 0.3    # the map alone, unbiased: at the truth
+    assert _track(1.0, 0.0) < 0.3   # both references consistent: still at the truth
+    biased_map = _track(0.0, 0.01)   # the map's texture 1 cm off on its surface
+    assert biased_map > 2.0
+    both = _track(1.0, 0.01)
+    keyframe_led = _track(20.0, 0.01)
+    # the keyframe, at its own pose, pulls toward the truth; the more weight, the closer
+    assert keyframe_led < both < 0.8 * biased_map
+    assert keyframe_led < 0.25 * biased_map
