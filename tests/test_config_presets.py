@@ -125,6 +125,17 @@ def test_monocular_runs_track_with_the_mono_depth_weight():
     assert tracking_settings(keep).depth_weight == 0.7
 
 
+def test_monocular_runs_track_with_the_mono_keyframe_weight():
+    rgbd = preset_config("mope", {"tracking.keyframe_weight": 0.6})
+    assert tracking_settings(rgbd) is rgbd.tracking
+    mono = apply_overrides(rgbd, {"depth_prior_kind": "relative"})
+    assert tracking_settings(mono).keyframe_weight == mono.mono.tracking_keyframe_weight == 0.0
+    assert mono.tracking.keyframe_weight == 0.6  # the config keeps what was given
+    keep = apply_overrides(mono, {"mono.tracking_keyframe_weight": None})
+    assert tracking_settings(keep).keyframe_weight == 0.6
+    assert tracking_settings(keep).depth_weight == 0.0   # the other mono field still applies
+
+
 def test_monocular_runs_insert_with_the_mono_behind_tolerance():
     rgbd = preset_config("mope", {"mapping.insert_behind_rel": 0.04})
     assert mapping_settings(rgbd).insert_behind_rel == 0.04

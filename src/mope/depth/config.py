@@ -45,6 +45,8 @@ class MonoDepthConfig:
     """Aligned depth beyond this (m), or a non-positive inverse depth, is invalid (0)."""
     tracking_depth_weight: float | None = 0.0
     """Monocular runs: the tracker's depth-term weight lambda_D (None: tracking.depth_weight)."""
+    tracking_keyframe_weight: float | None = 0.0
+    """Monocular runs: the tracker's keyframe-term weight (None: tracking.keyframe_weight)."""
     metric_refine_scale: bool = False
     """Metric models: fit a per-frame scale (no shift) to the map; off: the output as is."""
     insert_behind_rel: float | None = 0.15
@@ -75,4 +77,5 @@ class MonoDepthConfig:
             "align_max_pixels": count(100, 10_000_000), "min_pixels": count(3, 10_000_000),
             "disagree_rel": num(0), "max_depth": num(0, lo_open=True),
             "tracking_depth_weight": num(0, none=True), "metric_refine_scale": FLAG,
+            "tracking_keyframe_weight": num(0, none=True),
             "insert_behind_rel": num(0, none=True), "color_depth_mix": num(0, 1, none=True)})

@@ -91,8 +91,10 @@ class TrackingConfig:
     """No depth residual where the render depth changes by more than this fraction per pixel."""
     depth_weight: float = 1.0
     """lambda_D: weight of the depth term relative to the photometric term."""
-    keyframe_weight: float = 0.0
+    keyframe_weight: float = 1.0
     """Weight of the residuals against the last keyframe's own image and depth (0: map only)."""
+    keyframe_levels: int = 1
+    """The keyframe residuals enter this many of the finest pyramid levels."""
     robust_kernel: Literal["cauchy", "huber"] = "cauchy"
     """IRLS weight of a normalised residual r: "cauchy" 1 / (1 + (r/k)^2), "huber" min(1, k/|r|)."""
     robust_scale: float = 2.0
@@ -132,7 +134,7 @@ class TrackingConfig:
                                f"a non-empty list of integers in [0, {MAX_ITERATIONS}], not all 0"),
             "sigma_photo": num(0, lo_open=True), "sigma_depth": num(0, lo_open=True),
             "depth_edge_rel": num(0, lo_open=True), "depth_weight": num(0),
-            "keyframe_weight": num(0),
+            "keyframe_weight": num(0), "keyframe_levels": count(1, 8),
             "robust_kernel": choice("cauchy", "huber"), "robust_scale": num(0, lo_open=True),
             "depth_residual": choice("point_to_plane", "depth"),
             "alpha_valid": num(0, 1, hi_open=True), "lm_damping": num(0), "exposure": FLAG,
@@ -434,11 +436,17 @@ _ABSENT = _Absent()
 
 def tracking_settings(cfg: SlamConfig) -> TrackingConfig:
     """The tracker's settings of a run: ``cfg.tracking``, except that on monocular depth
-    (``is_monocular``) the depth-term weight is ``mono.tracking_depth_weight`` unless that is
-    None. Both fields stay as given in the config (and its config.json)."""
-    if is_monocular(cfg) and cfg.mono.tracking_depth_weight is not None:
-        return dataclasses.replace(cfg.tracking, depth_weight=cfg.mono.tracking_depth_weight)
-    return cfg.tracking
+    (``is_monocular``) the depth-term and keyframe-term weights are ``mono.tracking_depth_weight``
+    and ``mono.tracking_keyframe_weight``, each unless it is None. The config keeps every field
+    as given (and its config.json)."""
+    if not is_monocular(cfg):
+        return cfg.tracking
+    m, out = cfg.mono, {}
+    if m.tracking_depth_weight is not None:
+        out["depth_weight"] = m.tracking_depth_weight
+    if m.tracking_keyframe_weight is not None:
+        out["keyframe_weight"] = m.tracking_keyframe_weight
+    return dataclasses.replace(cfg.tracking, **out)
 
 
 def mapping_settings(cfg: SlamConfig) -> MappingConfig:

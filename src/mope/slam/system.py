@@ -243,7 +243,7 @@ class System:
         self.posterior = PosteriorState(cfg.permanence, self.cam.input.K, self.cam.input.h,
                                         self.cam.input.w, self.device)
         self.motion = ConstantVelocity()
-        tracking = tracking_settings(cfg)  # monocular depth: mono.tracking_depth_weight
+        tracking = tracking_settings(cfg)  # monocular depth: the mono.tracking_* weights
         self.tracker = Tracker(tracking)
         self.keyframes = KeyframeManager(cfg.keyframes)
         self.mapper = Mapper(self.map, self.uncertainty, self.cam.map.K, self.cam.map.w,
@@ -554,7 +554,7 @@ class System:
         """The last keyframe as the tracker's second reference (``tracking.keyframe_weight``):
         its image, its depth where its posterior says static, at the tracking resolution."""
         kf = self.keyframes.last
-        if kf is None or self.cfg.tracking.keyframe_weight <= 0:
+        if kf is None or self.tracker.cfg.keyframe_weight <= 0:
             return None
         hw = self.cam.track.hw
         rgb, depth = (kf.rgb, kf.depth) if tuple(kf.depth.shape) == tuple(hw) else \

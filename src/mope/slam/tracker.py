@@ -19,7 +19,7 @@ The tracked camera-to-world pose is T_pred_c2w @ T.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import Enum
 
 import torch
@@ -348,15 +348,22 @@ def align(gray: Tensor, depth: Tensor, weight: Tensor, r_gray: Tensor, r_depth: 
                             r_depth.to(f32), r_alpha.to(f32), K.to(dev, f32), cfg)
     if keyframe is not None and cfg.keyframe_weight > 0:
         kd = torch.where(keyframe.valid, keyframe.depth.detach(), torch.zeros_like(depth))
+        # the finest keyframe_levels only: the coarse levels find the basin, which the map's
+        # render gives as well; the keyframe corrects a sub-pixel bias (and costs as much again)
+        n_kf = min(cfg.keyframe_levels, len(levels))
         kf_levels = _build_pyramid(gray.to(f32), depth.to(f32), weight.to(f32) *
                                    cfg.keyframe_weight, keyframe.gray.detach().to(f32),
-                                   kd.to(f32), keyframe.valid.to(f32), K.to(dev, f32), cfg)
+                                   kd.to(f32), keyframe.valid.to(f32), K.to(dev, f32),
+                                   replace(cfg, pyramid_levels=n_kf))
+        first_kf = len(levels) - len(kf_levels)
         A = keyframe.ref_to_kf.to(dev, torch.float64)
         Ad = adjoint8(A)
 
         def equations(li: int, T: Tensor, ab: Tensor):
+            if li < first_kf:
+                return _normal_equations(levels[li], T, ab, cfg)
             ne, ne_k = _normal_equations(levels[li], T, ab, cfg), \
-                _normal_equations(kf_levels[li], (A @ T.double()).to(f32), ab, cfg)
+                _normal_equations(kf_levels[li - first_kf], (A @ T.double()).to(f32), ab, cfg)
             if ne is None or ne_k is None:
                 return ne if ne_k is None else None
             Hk, gk = Ad.T @ ne_k[0] @ Ad, Ad.T @ ne_k[1]
