@@ -6,7 +6,10 @@ frame it then reports, in mm from the true position:
 
 * ``pred``     the constant-velocity prediction,
 * ``tracked``  the tracker's result from that prediction (what the run uses),
-* ``from_gt``  the tracker's result when started at the true pose against the map rendered there.
+* ``from_gt``  the tracker's result when started at the true pose against the map rendered there
+  (and the last keyframe, as in a run),
+* ``kf_only``  the tracker's result against the last keyframe's own image and depth alone (the
+  tracker's second reference, ``tracking.keyframe_weight``), started at the keyframe's pose.
 
 ``from_gt`` far from zero means the alignment's optimum itself lies off the truth (the map's
 rendering, the resolution, the residual model), not its convergence; ``tracked`` ~ ``from_gt``
@@ -37,7 +40,7 @@ def main(argv=None) -> int:
     from mope.slam.api import open_for_slam
     from mope.slam.config import parse_overrides, preset_config
     from mope.slam.gaussians import render_map
-    from mope.slam.system import System, _resize
+    from mope.slam.system import System, _resize, keyframe_reference
     from mope.slam.tracker import to_gray
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -68,7 +71,8 @@ def main(argv=None) -> int:
             c = self.cam.track
             r = render_map(self.map, g.float(), c.K, c.w, c.h, self.backend)
             from_gt = self.tracker.track(s.rgb_t, s.depth_t, _resize(s.weight, c.hw), r.color,
-                                         r.depth, r.alpha, c.K, g.float())
+                                         r.depth, r.alpha, c.K, g.float(),
+                                         self._keyframe_reference(g))
 
             def mm(pose):
                 d = torch.linalg.inv(g) @ pose.detach().cpu().to(torch.float64)
@@ -77,11 +81,18 @@ def main(argv=None) -> int:
             off_w = from_gt.pose_c2w.detach().cpu().to(torch.float64)[:3, 3] - g[:3, 3]
             v = g[:3, 3] - truth[self._index - 1][:3, 3]
             along = float(off_w @ v) / max(float(v.norm()), 1e-12)
+            kf = self.keyframes.last
+            ref = keyframe_reference(kf, truth[kf.index], c.hw, cfg.permanence.tau_ins)
+            kf_only = self.tracker.track(s.rgb_t, s.depth_t, _resize(s.weight, c.hw),
+                                         ref.gray[..., None].expand(-1, -1, 3),
+                                         ref.depth, ref.valid.float(), c.K,
+                                         truth[kf.index].float())
             shift = _image_shift(to_gray(s.rgb_t), r, cfg.tracking.alpha_valid)
             dshift = _depth_shift(s.depth_t, r, cfg.tracking.alpha_valid)
+            kf_mm = mm(kf_only.pose_c2w)
             rows.append((self._index, mm(s.pose_pred), mm(s.track.pose_c2w),
                          mm(from_gt.pose_c2w), *(1000 * (g[:3, :3].T @ off_w)).tolist(),
-                         1000 * along, *shift, *dshift))
+                         1000 * along, *shift, *dshift, kf_mm))
 
     system = TruthKeyframes(cfg, seq.intrinsics)
     try:
@@ -107,6 +118,8 @@ def main(argv=None) -> int:
           + " / ".join(f"{np.nanmean(t):+.3f}" for t in thirds) + ")")
     print(f"its depth against the frame's, px: x {np.nanmean(r[:, 10]):+.3f} "
           f"y {np.nanmean(r[:, 11]):+.3f}")
+    print(f"against the last keyframe's image alone (kf_only), mm: mean {np.nanmean(r[:, 12]):.2f}"
+          f"   median {np.nanmedian(r[:, 12]):.2f}")
     return 0
 
 

@@ -149,6 +149,18 @@ def _resized(rgb: Tensor, depth: Tensor, hw: tuple[int, int]) -> tuple[Tensor, T
     return _resize(rgb, hw), _resize_depth(depth, hw)
 
 
+def keyframe_reference(kf: Keyframe, pose_ref: Tensor, hw: tuple[int, int],
+                       tau_ins: float) -> KeyframeReference:
+    """A keyframe as the tracker's second reference at resolution hw: its image, its depth
+    where its posterior p is below tau_ins (the pixels the map could have taken from it), and
+    the transform from the render at pose_ref (4,4) c2w to the keyframe's camera."""
+    rgb, depth = (kf.rgb, kf.depth) if tuple(kf.depth.shape) == tuple(hw) else \
+        _resized(kf.rgb, kf.depth, hw)
+    valid = (depth > 0) & (_resize(kf.p, hw) < tau_ins)
+    ref_to_kf = torch.linalg.inv(kf.pose_c2w.to(torch.float64)) @ pose_ref.to(torch.float64)
+    return KeyframeReference(to_gray(rgb), depth, valid, ref_to_kf.to(depth.device))
+
+
 @dataclass(frozen=True)
 class Camera:
     """One image resolution: size (h, w) and the (3,3) float32 intrinsics K for it."""
@@ -556,13 +568,7 @@ class System:
         kf = self.keyframes.last
         if kf is None or self.tracker.cfg.keyframe_weight <= 0:
             return None
-        hw = self.cam.track.hw
-        rgb, depth = (kf.rgb, kf.depth) if tuple(kf.depth.shape) == tuple(hw) else \
-            _resized(kf.rgb, kf.depth, hw)
-        p = _resize(kf.p, hw)
-        valid = (depth > 0) & (p < self.cfg.permanence.tau_ins)
-        ref_to_kf = torch.linalg.inv(kf.pose_c2w.to(torch.float64)) @ pose_ref.to(torch.float64)
-        return KeyframeReference(to_gray(rgb), depth, valid, ref_to_kf.to(self.device))
+        return keyframe_reference(kf, pose_ref, self.cam.track.hw, self.cfg.permanence.tau_ins)
 
     def _retry_from_last_pose(self, rgb: Tensor, depth: Tensor, weight: Tensor,
                               first: TrackResult) -> TrackResult:
