@@ -82,14 +82,15 @@ def main(argv=None) -> int:
             v = g[:3, 3] - truth[self._index - 1][:3, 3]
             along = float(off_w @ v) / max(float(v.norm()), 1e-12)
             kf = self.keyframes.last
-            ref = keyframe_reference(kf, truth[kf.index], c.hw, cfg.permanence.tau_ins)
+            ref = keyframe_reference(kf, truth[kf.index].to(kf.pose_c2w.device), c.hw,
+                                     cfg.permanence.tau_ins)
             kf_only = self.tracker.track(s.rgb_t, s.depth_t, _resize(s.weight, c.hw),
                                          ref.gray[..., None].expand(-1, -1, 3),
                                          ref.depth, ref.valid.float(), c.K,
                                          truth[kf.index].float())
             shift = _image_shift(to_gray(s.rgb_t), r, cfg.tracking.alpha_valid)
             dshift = _depth_shift(s.depth_t, r, cfg.tracking.alpha_valid)
-            kf_mm = mm(kf_only.pose_c2w)
+            kf_mm = float("nan") if kf_only.lost else mm(kf_only.pose_c2w)
             rows.append((self._index, mm(s.pose_pred), mm(s.track.pose_c2w),
                          mm(from_gt.pose_c2w), *(1000 * (g[:3, :3].T @ off_w)).tolist(),
                          1000 * along, *shift, *dshift, kf_mm))

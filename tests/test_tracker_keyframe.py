@@ -1,7 +1,7 @@
 """The tracker's second reference, the last keyframe's own image: on a textured plane seen
 from three poses (the frame, the map's render at a predicted pose, the keyframe elsewhere), the
-alignment must find the frame's true pose through the keyframe alone, and pull a biased map's
-optimum back toward the truth when both are used."""
+alignment must stay at the frame's true pose when both references agree, and the keyframe must
+pull a biased map's optimum back toward the truth, the more the heavier it weighs."""
 
 from __future__ import annotations
 
@@ -33,7 +33,7 @@ def _view(c2w: torch.Tensor, shift_x: float = 0.0):
     return gray.float(), lam.float()
 
 
-def _track(keyframe_weight: float, map_shift: float) -> float:
+def _track(keyframe_weight: float, map_shift: float, keyframe_levels: int = 1) -> float:
     """Position error (mm) of the tracked frame."""
     cur = se3_exp(torch.tensor([0.02, -0.01, 0.015, 0.01, -0.02, 0.005], dtype=torch.float64))
     ref = se3_exp(torch.tensor([0.024, -0.006, 0.01, 0.012, -0.017, 0.004], dtype=torch.float64))
@@ -41,8 +41,8 @@ def _track(keyframe_weight: float, map_shift: float) -> float:
     g, d = _view(cur)
     rg, rd = _view(ref, map_shift)
     kg, kd = _view(kf)
-    cfg = TrackingConfig(keyframe_weight=keyframe_weight, iterations=(30, 20, 20),
-                         convergence_eps=1e-9)
+    cfg = TrackingConfig(keyframe_weight=keyframe_weight, keyframe_levels=keyframe_levels,
+                         iterations=(30, 20, 20), convergence_eps=1e-9)
     keyframe = KeyframeReference(kg, kd, kd > 0, torch.linalg.inv(kf) @ ref)
     T, _, _ = align(g, d, torch.ones(H, W), rg, rd, torch.ones(H, W), K.float(), cfg, keyframe)
     est = ref @ T
@@ -60,3 +60,6 @@ def test_the_keyframe_term_recovers_the_pose_and_corrects_a_biased_map():
     # the keyframe, at its own pose, pulls toward the truth; the more weight, the closer
     assert keyframe_led < both < 0.8 * biased_map
     assert keyframe_led < 0.25 * biased_map
+    # on both pyramid levels (128 and 64 px wide here) as well
+    assert _track(1.0, 0.0, keyframe_levels=2) < 0.3
+    assert _track(20.0, 0.01, keyframe_levels=2) < 0.25 * biased_map

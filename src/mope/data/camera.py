@@ -253,7 +253,7 @@ def resolve_camera(intrinsics, *, folder: Path | None = None, distortion=None,
             if not p.is_file():
                 raise DataError(f"intrinsics {str(intrinsics)!r}: neither a preset "
                                 f"({', '.join(PRESETS)}), nor an existing file, nor the values "
-                                f"'fx fy cx cy width height'")
+                                f"'fx fy cx cy width height', nor 'fov DEGREES'")
             cam = read_intrinsics_file(p)
         else:
             try:

@@ -566,7 +566,10 @@ class System:
         """The last keyframe as the tracker's second reference (``tracking.keyframe_weight``):
         its image, its depth where its posterior says static, at the tracking resolution."""
         kf = self.keyframes.last
-        if kf is None or self.tracker.cfg.keyframe_weight <= 0:
+        # the tracker's one (a, b) maps the frame onto both references, so the keyframe must
+        # hold the map's brightness (stored exposure-compensated)
+        if kf is None or self.tracker.cfg.keyframe_weight <= 0 or \
+                not self.cfg.mapping.exposure_compensation:
             return None
         return keyframe_reference(kf, pose_ref, self.cam.track.hw, self.cfg.permanence.tau_ins)
 

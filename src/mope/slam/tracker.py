@@ -347,7 +347,8 @@ def align(gray: Tensor, depth: Tensor, weight: Tensor, r_gray: Tensor, r_depth: 
     levels = _build_pyramid(gray.to(f32), depth.to(f32), weight.to(f32), r_gray.to(f32),
                             r_depth.to(f32), r_alpha.to(f32), K.to(dev, f32), cfg)
     if keyframe is not None and cfg.keyframe_weight > 0:
-        kd = torch.where(keyframe.valid, keyframe.depth.detach(), torch.zeros_like(depth))
+        kd = keyframe.depth.detach()
+        kd = torch.where(keyframe.valid & (kd < cfg.depth_max), kd, torch.zeros_like(kd))
         # the finest keyframe_levels only: the coarse levels find the basin, which the map's
         # render gives as well; the keyframe corrects a sub-pixel bias (and costs as much again)
         n_kf = min(cfg.keyframe_levels, len(levels))
@@ -403,7 +404,9 @@ def align(gray: Tensor, depth: Tensor, weight: Tensor, r_gray: Tensor, r_depth: 
                 if lam > 1e4:
                     break
     # final residual at the finest level
-    ne = _normal_equations(levels[-1], T.to(f32), ab.to(f32), cfg)  # the map's alone
+    # the map's residual alone: the divergence tests and the retry compare it across frames and
+    # hypotheses, and it is defined whether or not a keyframe term was used
+    ne = _normal_equations(levels[-1], T.to(f32), ab.to(f32), cfg)
     info = {"chi2": float("inf"), "valid": 0, "iterations": total_it}
     if ne is not None:
         _, _, chi2, wsum, n_valid = ne
