@@ -439,14 +439,8 @@ def tracking_settings(cfg: SlamConfig) -> TrackingConfig:
     (``is_monocular``) the depth-term and keyframe-term weights are ``mono.tracking_depth_weight``
     and ``mono.tracking_keyframe_weight``, each unless it is None. The config keeps every field
     as given (and its config.json)."""
-    if not is_monocular(cfg):
-        return cfg.tracking
-    m, out = cfg.mono, {}
-    if m.tracking_depth_weight is not None:
-        out["depth_weight"] = m.tracking_depth_weight
-    if m.tracking_keyframe_weight is not None:
-        out["keyframe_weight"] = m.tracking_keyframe_weight
-    return dataclasses.replace(cfg.tracking, **out)
+    return _with_mono(cfg, cfg.tracking, {"tracking_depth_weight": "depth_weight",
+                                          "tracking_keyframe_weight": "keyframe_weight"})
 
 
 def mapping_settings(cfg: SlamConfig) -> MappingConfig:
@@ -458,14 +452,18 @@ def mapping_settings(cfg: SlamConfig) -> MappingConfig:
     strong as a sensor's holds the map to its own drift, which the colour's multi-view
     consistency corrects (metric networks get the same share). The config keeps every field
     as given."""
+    return _with_mono(cfg, cfg.mapping, {"insert_behind_rel": "insert_behind_rel",
+                                         "color_depth_mix": "color_depth_mix"})
+
+
+def _with_mono(cfg: SlamConfig, section, fields: dict[str, str]):
+    """``section`` itself on sensor depth; on monocular depth a copy in which each ``mono``
+    field of ``fields`` (mono name -> section name) that is not None replaces its field."""
     if not is_monocular(cfg):
-        return cfg.mapping
-    m, out = cfg.mono, {}
-    if m.insert_behind_rel is not None:
-        out["insert_behind_rel"] = m.insert_behind_rel
-    if m.color_depth_mix is not None:
-        out["color_depth_mix"] = m.color_depth_mix
-    return dataclasses.replace(cfg.mapping, **out)
+        return section
+    out = {name: getattr(cfg.mono, m) for m, name in fields.items()
+           if getattr(cfg.mono, m) is not None}
+    return dataclasses.replace(section, **out)
 
 
 def is_monocular(cfg: SlamConfig) -> bool:
