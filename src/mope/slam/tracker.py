@@ -99,28 +99,70 @@ def _min_pool3(x: Tensor) -> Tensor:
 
 
 @dataclass
+class _Frame:
+    """The current frame's pixels that can give a residual at one pyramid level (depth > 0 and
+    weight > 0): constant over the iterations, and shared by every reference."""
+
+    hw: tuple[int, int]
+    K: Tensor  # (3,3) at this level
+    X: Tensor  # (N,3) back-projected at the pixel centres, current camera
+    gray: Tensor  # (N,)
+    weight: Tensor  # (N,) (1 - p) w
+    sigma_d: Tensor  # (N,) the measured depth's noise sigma_D(z) (constant in xi)
+
+
+@dataclass
 class _Level:
-    gray: Tensor  # current frame (H,W)
-    depth: Tensor  # current frame (H,W), 0 = invalid
-    weight: Tensor  # (1 - p) w on the current frame (H,W)
-    maps: Tensor  # (1, 13, H, W): render gray, gx, gy, render depth, dgx, dgy, depth-valid,
-    # render point (3, camera frame), render normal (3, unit, toward the camera)
-    photo_valid: Tensor  # (1, 1, H, W) render opacity valid (eroded)
-    K: Tensor  # (3,3)
+    frame: _Frame
+    maps: Tensor
+    """(1, C, H, W) the reference, sampled where a frame pixel projects (``_MAP_CHANNELS``)."""
 
 
-def _build_pyramid(gray, depth, weight, r_gray, r_depth, r_alpha, K, cfg: TrackingConfig):
-    levels = []
+#: channels of a reference's maps: the first five always, then the geometric residual's
+_MAP_CHANNELS = ("gray", "gx", "gy", "photo_valid", "depth_valid")
+_GEOMETRY_CHANNELS = {"depth": ("depth", "dgx", "dgy"),
+                      "point_to_plane": ("px", "py", "pz", "nx", "ny", "nz")}
+
+
+def _n_levels(width: int, cfg: TrackingConfig) -> int:
+    n = 1
+    while n < cfg.pyramid_levels and (width >> n) >= cfg.min_level_width:
+        n += 1
+    return n
+
+
+def _frame_levels(gray, depth, weight, K, n_levels: int, cfg: TrackingConfig) -> list[_Frame]:
+    """The current frame (H,W each, depth 0 = invalid) at n_levels resolutions, finest first."""
+    out = []
     valid_d = depth > 0
-    r_valid = r_alpha > cfg.alpha_valid
-    r_dvalid = r_valid & (r_depth > 0)
-    n_levels = 1
-    while n_levels < cfg.pyramid_levels and (gray.shape[1] >> n_levels) >= cfg.min_level_width:
-        n_levels += 1
     for lvl in range(n_levels):
         if lvl > 0:
             gray, weight = _pool(gray), _pool(weight)
             depth, valid_d = _pool_valid(depth, valid_d)
+            K = K.clone()
+            K[:2] *= 0.5
+        d = depth * valid_d
+        H, W = d.shape
+        idx = ((d > 0) & (weight > 0)).reshape(-1).nonzero()[:, 0]
+        v = torch.div(idx, W, rounding_mode="floor")
+        u = idx - v * W
+        z = d.reshape(-1)[idx]
+        X = torch.stack([((u + 0.5) - K[0, 2]) / K[0, 0] * z,
+                         ((v + 0.5) - K[1, 2]) / K[1, 1] * z, z], -1)
+        out.append(_Frame((H, W), K, X, gray.reshape(-1)[idx], weight.reshape(-1)[idx],
+                          cfg.sigma_depth * z.clamp_min(0.5) ** 2))
+    return out
+
+
+def _reference_maps(r_gray, r_depth, r_alpha, K, n_levels: int,
+                    cfg: TrackingConfig) -> list[Tensor]:
+    """A reference (render or keyframe: gray, depth, alpha (H,W)) at n_levels resolutions,
+    finest first, as (1, C, h, w) maps in the order of ``_MAP_CHANNELS``."""
+    out = []
+    r_valid = r_alpha > cfg.alpha_valid
+    r_dvalid = r_valid & (r_depth > 0)
+    for lvl in range(n_levels):
+        if lvl > 0:
             r_gray = _pool(r_gray)
             r_depth, r_dvalid = _pool_valid(r_depth, r_dvalid)
             r_valid = _pool(r_valid.to(r_gray.dtype)) > 0.99
@@ -132,10 +174,21 @@ def _build_pyramid(gray, depth, weight, r_gray, r_depth, r_alpha, K, cfg: Tracki
         smooth = (dgx.abs() + dgy.abs()) < cfg.depth_edge_rel * r_depth.clamp_min(1e-3)
         dv = _border_off(_min_pool3((r_dvalid & smooth).to(r_gray.dtype)))
         pv = _border_off(_min_pool3(r_valid.to(r_gray.dtype)))
-        pts, nrm = _points_normals(r_depth, K)
-        maps = torch.cat([torch.stack([r_gray, gx, gy, r_depth, dgx, dgy, dv]), pts, nrm])[None]
-        levels.append(_Level(gray, depth * valid_d, weight, maps, pv[None, None], K))
-    return levels[::-1]  # coarsest first
+        if cfg.depth_residual == "point_to_plane":
+            geometry = list(torch.cat(_points_normals(r_depth, K)))
+        else:
+            geometry = [r_depth, dgx, dgy]
+        out.append(torch.stack([r_gray, gx, gy, pv, dv, *geometry])[None])
+    return out
+
+
+def _build_pyramid(gray, depth, weight, r_gray, r_depth, r_alpha, K,
+                   cfg: TrackingConfig) -> list[_Level]:
+    """The current frame and a reference (all (H,W)) as pyramid levels, coarsest first."""
+    n = _n_levels(gray.shape[1], cfg)
+    frames = _frame_levels(gray, depth, weight, K, n, cfg)
+    maps = _reference_maps(r_gray, r_depth, r_alpha, K, n, cfg)
+    return [_Level(f, m) for f, m in zip(frames, maps)][::-1]
 
 
 def _border_off(valid: Tensor) -> Tensor:
@@ -203,78 +256,72 @@ def _residuals(lvl: _Level, T: Tensor, ab: Tensor, cfg: TrackingConfig):
     """Stacked normalised residuals of one level at the estimate (T (4,4), ab (2,)): J (2N,8)
     (d r / d (xi, a, b), xi a left perturbation of T), r (2N,), IRLS weights w (2N,), #valid
     pixels; photometric rows first, then geometric. None when no pixel has depth and weight."""
-    H_img, W_img = lvl.gray.shape
-    K = lvl.K
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    vmask = (lvl.depth > 0) & (lvl.weight > 0)
-    idx = vmask.reshape(-1).nonzero()[:, 0]
-    dev, dt = lvl.gray.device, lvl.gray.dtype
-    if idx.numel() == 0:
+    fr = lvl.frame
+    if fr.X.shape[0] == 0:
         return None
-    v = torch.div(idx, W_img, rounding_mode="floor")
-    u = idx - v * W_img
-    z = lvl.depth.reshape(-1)[idx]
-    X = torch.stack([((u + 0.5) - cx) / fx * z, ((v + 0.5) - cy) / fy * z, z], -1)
-    Xp = X @ T[:3, :3].T + T[:3, 3]
+    H_img, W_img = fr.hw
+    K = fr.K
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    Xp = fr.X @ T[:3, :3].T + T[:3, 3]
     x, y, zp = Xp.unbind(-1)
     front = zp > 1e-3
     zs = torch.where(front, zp, torch.ones_like(zp))
     uv = torch.stack([fx * x / zs + cx, fy * y / zs + cy], -1)
     s = _sample(lvl.maps, uv)
-    pv = _sample(lvl.photo_valid, uv)[0]
     inside = front & (uv[:, 0] >= 0.5) & (uv[:, 0] <= W_img - 0.5) & (uv[:, 1] >= 0.5) & \
         (uv[:, 1] <= H_img - 0.5)
-    valid_I = inside & (pv > 0.999)
-    valid_D = inside & (s[6] > 0.999)
-    base = lvl.weight.reshape(-1)[idx]
-    Ic = lvl.gray.reshape(-1)[idx]
+    valid_I = inside & (s[3] > 0.999)
+    valid_D = inside & (s[4] > 0.999)
+    N = x.shape[0]
 
-    # d pi / d X' (2x3 per point) and dX'/dxi = [I, -[X']x]
+    # dX'/dxi = [I, -[X']x] and d pi / d X' = [[fx/z', 0, -fx x'/z'^2], [0, fy/z', -fy y'/z'^2]];
+    # written per column (N,) rather than as (N,2,3) products: the tracker's hot loop
     iz = 1.0 / zs
-    zero = torch.zeros_like(x)
-    du = torch.stack([fx * iz, zero, -fx * x * iz * iz], -1)  # (N,3)
-    dv_ = torch.stack([zero, fy * iz, -fy * y * iz * iz], -1)
+    du0, du2 = fx * iz, -fx * x * iz * iz
+    dv1, dv2 = fy * iz, -fy * y * iz * iz
 
-    def chain(row: Tensor) -> Tensor:  # (N,3) d/dX' -> (N,6) d/dxi
-        rx, ry, rz = row.unbind(-1)
+    def chain(r0: Tensor, r1: Tensor, r2: Tensor) -> list[Tensor]:  # d/dX' -> 6 x d/dxi
         # row . (-[X']x phi) = (X' x row) . phi
-        rot = torch.stack([y * rz - zp * ry, zp * rx - x * rz, x * ry - y * rx], -1)
-        return torch.cat([row, rot], -1)
+        return [r0, r1, r2, y * r2 - zp * r1, zp * r0 - x * r2, x * r1 - y * r0]
 
-    gI = s[1][:, None] * du + s[2][:, None] * dv_  # d I_r / dX'
+    gx, gy = s[1], s[2]  # d I_r / dX' = (gx, gy) d pi / dX'
+    JI = chain(-(gx * du0), -(gy * dv1), -(gx * du2 + gy * dv2))
     if cfg.depth_residual == "point_to_plane":
         # r_D = n . (X' - P) with the render's point P and normal n where X' projects (both held
         # fixed in the Jacobian, as in ICP): dr/dX' = n
-        nrm = s[10:13].T
-        length = nrm.norm(dim=1)
+        nrm = s[8:11]
+        length = nrm.norm(dim=0)
         # an interpolated normal shorter than 1 mixes in a missing one (border, hole) or
         # normals of a crease: no plane to measure against there
         valid_D = valid_D & (length > 0.99)
-        nrm = nrm / length.clamp_min(1e-12)[:, None]
-        gD = nrm
+        nrm = nrm / length.clamp_min(1e-12)
+        JD = chain(*nrm)
     else:  # r_D = D_r(pi(X')) - z' along the ray
-        gD = s[4][:, None] * du + s[5][:, None] * dv_
-        gD = gD - torch.stack([zero, zero, torch.ones_like(x)], -1)  # minus dz'/dX'
+        JD = chain(s[6] * du0, s[7] * dv1, s[6] * du2 + s[7] * dv2 - 1)
 
     sI = cfg.sigma_photo
-    sD = cfg.sigma_depth * z.clamp_min(0.5) ** 2  # the measured depth's noise (constant in xi)
+    sD = fr.sigma_d
     a, b = ab[0], ab[1]
+    Ic = fr.gray
+    J = torch.empty(2 * N, 8, dtype=x.dtype, device=x.device)
+    ie = torch.ones_like(Ic) if cfg.exposure else torch.zeros_like(Ic)
+    torch.stack([c / sI for c in JI] + [Ic * ie / sI, ie / sI], -1, out=J[:N])
+    torch.stack([c / sD for c in JD], -1, out=J[N:, :6])
+    J[N:, 6:] = 0
+    r = torch.empty(2 * N, dtype=x.dtype, device=x.device)
+    w = torch.empty_like(r)
     rI = (a * Ic + b - s[0]) / sI
     if cfg.depth_residual == "point_to_plane":
-        rD = (nrm * (Xp - s[7:10].T)).sum(-1) / sD
+        rD = (nrm * (Xp.T - s[5:8])).sum(0) / sD
     else:
-        rD = (s[3] - zp) / sD
-    JI = torch.cat([-chain(gI), Ic[:, None], torch.ones_like(Ic)[:, None]], -1) / sI
-    JD = torch.cat([chain(gD), torch.zeros_like(gD[:, :2])], -1) / sD[:, None]
-    if not cfg.exposure:
-        JI[:, 6:] = 0
+        rD = (s[5] - zp) / sD
     k, kern = cfg.robust_scale, cfg.robust_kernel
-    wI = base * valid_I * robust_weight(rI, k, kern)
-    wD = cfg.depth_weight * base * valid_D * robust_weight(rD, k, kern)
-    rI = torch.where(valid_I, rI, torch.zeros_like(rI))
-    rD = torch.where(valid_D, rD, torch.zeros_like(rD))
-    return torch.cat([JI, JD], 0), torch.cat([rI, rD], 0), torch.cat([wI, wD], 0), \
-        int((valid_I | valid_D).sum())
+    torch.mul(fr.weight * valid_I, robust_weight(rI, k, kern), out=w[:N])
+    torch.mul(cfg.depth_weight * fr.weight * valid_D, robust_weight(rD, k, kern), out=w[N:])
+    zero = torch.zeros((), dtype=x.dtype, device=x.device)
+    torch.where(valid_I, rI, zero, out=r[:N])
+    torch.where(valid_D, rD, zero, out=r[N:])
+    return J, r, w, int((valid_I | valid_D).sum())
 
 
 def _solve(Hn: Tensor, gn: Tensor, ab: Tensor, lam: float, cfg: TrackingConfig) -> Tensor | None:
@@ -344,18 +391,22 @@ def align(gray: Tensor, depth: Tensor, weight: Tensor, r_gray: Tensor, r_depth: 
     gray, depth, weight = gray.detach(), depth.detach(), weight.detach()
     r_gray, r_depth, r_alpha = r_gray.detach(), r_depth.detach(), r_alpha.detach()
     depth = torch.where((depth > 0) & (depth < cfg.depth_max), depth, torch.zeros_like(depth))
-    levels = _build_pyramid(gray.to(f32), depth.to(f32), weight.to(f32), r_gray.to(f32),
-                            r_depth.to(f32), r_alpha.to(f32), K.to(dev, f32), cfg)
+    K = K.to(dev, f32)
+    n = _n_levels(gray.shape[1], cfg)
+    frames = _frame_levels(gray.to(f32), depth.to(f32), weight.to(f32), K, n, cfg)
+    maps = _reference_maps(r_gray.to(f32), r_depth.to(f32), r_alpha.to(f32), K, n, cfg)
+    levels = [_Level(f, m) for f, m in zip(frames, maps)][::-1]  # coarsest first
     if keyframe is not None and cfg.keyframe_weight > 0:
         kd = keyframe.depth.detach()
         kd = torch.where(keyframe.valid & (kd < cfg.depth_max), kd, torch.zeros_like(kd))
         # the finest keyframe_levels only: the coarse levels find the basin, which the map's
         # render gives as well; the keyframe corrects a sub-pixel bias (and costs as much again)
-        n_kf = min(cfg.keyframe_levels, len(levels))
-        kf_levels = _build_pyramid(gray.to(f32), depth.to(f32), weight.to(f32) *
-                                   cfg.keyframe_weight, keyframe.gray.detach().to(f32),
-                                   kd.to(f32), keyframe.valid.to(f32), K.to(dev, f32),
-                                   replace(cfg, pyramid_levels=n_kf))
+        n_kf = min(cfg.keyframe_levels, n)
+        kf_maps = _reference_maps(keyframe.gray.detach().to(f32), kd.to(f32),
+                                  keyframe.valid.to(f32), K, n_kf, cfg)
+        # the same frame pixels, their weight scaled by the term's
+        kf_levels = [_Level(replace(f, weight=f.weight * cfg.keyframe_weight), m)
+                     for f, m in zip(frames, kf_maps)][::-1]
         first_kf = len(levels) - len(kf_levels)
         A = keyframe.ref_to_kf.to(dev, torch.float64)
         Ad = adjoint8(A)
