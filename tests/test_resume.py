@@ -239,3 +239,32 @@ def test_system_state_round_trip_gives_the_same_next_frame(seq):
     assert torch.equal(ra.p, rb.p) and torch.equal(ra.beta, rb.beta)
     for name in ("means", "quats", "log_scales", "opacity_logits", "colors"):
         assert torch.equal(getattr(a.map, name), getattr(b.map, name)), name
+
+
+@pytest.mark.parametrize("removed_from", ["checkpoint", "this version"])
+def test_a_checkpoint_of_another_version_s_settings_is_refused_without_a_futile_hint(
+        removed_from, tmp_path):
+    """A setting added since the checkpoint was written (or removed): no --config reproduces
+    the run's settings, so the refusal says so instead of suggesting the run's config.json."""
+    from mope.errors import ConfigError
+    from mope.slam.checkpoint import check_inputs
+    from mope.slam.config import config_to_dict
+
+    def inputs(config):
+        return {"config": config, "camera": [100.0, 100.0, 80.0, 60.0, 160, 120], "frames": 16}
+
+    full = config_to_dict(SlamConfig())
+    lacking = json.loads(json.dumps(full))
+    del lacking["tracking"]["keyframe_weight"]
+    was, now = (lacking, full) if removed_from == "checkpoint" else (full, lacking)
+    check_inputs({"loop": {"inputs": inputs(full)}}, tmp_path, inputs(full))  # the same: passes
+    with pytest.raises(ConfigError) as e:
+        check_inputs({"loop": {"inputs": inputs(was)}}, tmp_path, inputs(now))
+    msg = str(e.value)
+    assert "tracking.keyframe_weight" in msg and "version" in msg, msg
+    assert "config.json" not in msg and "\n" not in msg, msg
+    # an ordinary difference still gets the hint to resume with the run's settings
+    other = json.loads(json.dumps(full))
+    other["tracking"]["keyframe_weight"] = 0.5
+    with pytest.raises(ConfigError, match="config.json"):
+        check_inputs({"loop": {"inputs": inputs(full)}}, tmp_path, inputs(other))

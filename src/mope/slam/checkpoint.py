@@ -325,6 +325,15 @@ def check_inputs(ckpt: dict, out: Path, now: dict) -> None:
                              {**now["config"], "checkpoint_every": None}, "")
     if diff is not None:
         key, a, b = diff
+        if a is _ABSENT or b is _ABSENT:
+            # a setting added or removed since the checkpoint was written: no config given to
+            # this version can reproduce the run's, so the hint below would not help
+            what = (f"without the setting {key} (this version has {b!r})" if a is _ABSENT else
+                    f"with the setting {key} = {a!r}, which this version does not have")
+            raise ConfigError(f"--resume: the run in {out} was checkpointed by a version of "
+                              f"mope {what}; this version cannot continue it: start it again "
+                              f"without --resume (with --overwrite), or finish it with the "
+                              f"version that wrote it")
         raise ConfigError(f"--resume: the configuration differs from the run's in {out}: {key} "
                           f"is {b!r}, the run has {a!r} (resume with the run's settings, e.g. "
                           f"--config {Path(out) / 'config.json'})")
@@ -345,11 +354,16 @@ def check_inputs(ckpt: dict, out: Path, now: dict) -> None:
                   file=sys.stderr)
 
 
+_ABSENT = object()
+"""A key one of the two dicts ``_first_difference`` compares lacks."""
+
+
 def _first_difference(a, b, prefix: str):
-    """(dotted key, a's value, b's value) of the first difference of two nested dicts."""
+    """(dotted key, a's value, b's value) of the first difference of two nested dicts; a value
+    is ``_ABSENT`` where its dict lacks the key."""
     if isinstance(a, dict) and isinstance(b, dict):
         for key in sorted(set(a) | set(b)):
-            d = _first_difference(a.get(key), b.get(key), f"{prefix}{key}.")
+            d = _first_difference(a.get(key, _ABSENT), b.get(key, _ABSENT), f"{prefix}{key}.")
             if d is not None:
                 return d
         return None
