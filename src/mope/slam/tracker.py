@@ -113,18 +113,17 @@ class _Frame:
 
 @dataclass
 class _Level:
+    """One pyramid level of one alignment: the current frame against one reference."""
+
     frame: _Frame
     maps: Tensor
-    """(1, C, H, W) the reference, sampled where a frame pixel projects (``_MAP_CHANNELS``)."""
-
-
-#: channels of a reference's maps: the first five always, then the geometric residual's
-_MAP_CHANNELS = ("gray", "gx", "gy", "photo_valid", "depth_valid")
-_GEOMETRY_CHANNELS = {"depth": ("depth", "dgx", "dgy"),
-                      "point_to_plane": ("px", "py", "pz", "nx", "ny", "nz")}
+    """(1, C, h, w) the reference, sampled where a frame pixel projects: gray, its gradients gx,
+    gy, photometric validity, depth validity, then the geometric residual's: for "depth" the
+    depth and its gradients dgx, dgy; for "point_to_plane" the point (3) and unit normal (3)."""
 
 
 def _n_levels(width: int, cfg: TrackingConfig) -> int:
+    """How many pyramid levels an image this wide gets (``pyramid_levels``, ``min_level_width``)."""
     n = 1
     while n < cfg.pyramid_levels and (width >> n) >= cfg.min_level_width:
         n += 1
@@ -157,7 +156,7 @@ def _frame_levels(gray, depth, weight, K, n_levels: int, cfg: TrackingConfig) ->
 def _reference_maps(r_gray, r_depth, r_alpha, K, n_levels: int,
                     cfg: TrackingConfig) -> list[Tensor]:
     """A reference (render or keyframe: gray, depth, alpha (H,W)) at n_levels resolutions,
-    finest first, as (1, C, h, w) maps in the order of ``_MAP_CHANNELS``."""
+    finest first, as (1, C, h, w) maps (``_Level.maps``)."""
     out = []
     r_valid = r_alpha > cfg.alpha_valid
     r_dvalid = r_valid & (r_depth > 0)
