@@ -255,8 +255,8 @@ def summary_table(summary: dict) -> str:
 def targets(summary: dict, frames: int) -> list[dict]:
     """The issue's targets on the means over the seeds: one entry per target and scenario run,
     with ``value``, ``limit`` and ``passed`` (None where a number is missing)."""
-    def mean(sc, run, k):
-        return summary[sc][run][k]["mean"]
+    def mean(sc, run, k):  # None where the run was not made (e.g. --rgbd-scenarios)
+        return summary[sc][run][k]["mean"] if run in summary[sc] else None
 
     def check(name, sc, value, limit, ok, unit):
         return {"target": name, "scenario": sc, "value": value, "limit": limit, "unit": unit,

@@ -73,6 +73,15 @@ def test_missing_numbers_give_no_verdict(mono):
     assert mono.targets_table(tg).count("n/a") == 6
 
 
+def test_a_run_not_made_gives_no_verdict(mono):
+    """``--rgbd-scenarios`` with no scenario: static has no RGB-D run to compare with."""
+    res = {"static/seed0": {"mope-mono": _r(0.01, 0.02, None),
+                            "memoryless-mono": _r(0.01, 0.02, None)}}
+    tg = {t["target"].split(" (")[0]: t for t in mono.targets(mono.summarize(res), 240)}
+    assert tg["ATE mope-mono / mope RGB-D <= 2"]["passed"] is None
+    assert tg["scale drift mope-mono <= 5 %"]["passed"] is True
+
+
 def test_figure_is_written(mono, tmp_path):
     path = tmp_path / "f" / "mono.png"
     mono.figure(mono.summarize(RESULTS), RESULTS, path, "test")
