@@ -263,6 +263,12 @@ def test_a_checkpoint_of_another_version_s_settings_is_refused_without_a_futile_
     msg = str(e.value)
     assert "tracking.keyframe_weight" in msg and "version" in msg, msg
     assert "config.json" not in msg and "\n" not in msg, msg
+    # a whole section missing is named, not printed
+    no_section = json.loads(json.dumps(full))
+    del no_section["tracking"]
+    with pytest.raises(ConfigError, match="a section") as e:
+        check_inputs({"loop": {"inputs": inputs(no_section)}}, tmp_path, inputs(full))
+    assert len(str(e.value)) < 400, str(e.value)
     # an ordinary difference still gets the hint to resume with the run's settings
     other = json.loads(json.dumps(full))
     other["tracking"]["keyframe_weight"] = 0.5

@@ -328,8 +328,10 @@ def check_inputs(ckpt: dict, out: Path, now: dict) -> None:
         if a is _ABSENT or b is _ABSENT:
             # a setting added or removed since the checkpoint was written: no config given to
             # this version can reproduce the run's, so the hint below would not help
-            what = (f"without the setting {key} (this version has {b!r})" if a is _ABSENT else
-                    f"with the setting {key} = {a!r}, which this version does not have")
+            def shown(v):  # a whole section would not fit the one line
+                return "a section" if isinstance(v, dict) else repr(v)
+            what = (f"without the setting {key} (this version has {shown(b)})" if a is _ABSENT
+                    else f"with the setting {key} = {shown(a)}, which this version does not have")
             raise ConfigError(f"--resume: the run in {out} was checkpointed by a version of "
                               f"mope {what}; this version cannot continue it: start it again "
                               f"without --resume (with --overwrite), or finish it with the "

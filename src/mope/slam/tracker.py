@@ -181,13 +181,18 @@ def _reference_maps(r_gray, r_depth, r_alpha, K, n_levels: int,
     return out
 
 
+def _levels(frames: list[_Frame], maps: list[Tensor]) -> list[_Level]:
+    """The frame and a reference's maps, both finest first, paired level by level from the
+    finest (as many levels as the shorter has), coarsest first as ``align`` runs them."""
+    return [_Level(f, m) for f, m in zip(frames, maps)][::-1]
+
+
 def _build_pyramid(gray, depth, weight, r_gray, r_depth, r_alpha, K,
                    cfg: TrackingConfig) -> list[_Level]:
     """The current frame and a reference (all (H,W)) as pyramid levels, coarsest first."""
     n = _n_levels(gray.shape[1], cfg)
-    frames = _frame_levels(gray, depth, weight, K, n, cfg)
-    maps = _reference_maps(r_gray, r_depth, r_alpha, K, n, cfg)
-    return [_Level(f, m) for f, m in zip(frames, maps)][::-1]
+    return _levels(_frame_levels(gray, depth, weight, K, n, cfg),
+                   _reference_maps(r_gray, r_depth, r_alpha, K, n, cfg))
 
 
 def _border_off(valid: Tensor) -> Tensor:
@@ -390,11 +395,11 @@ def align(gray: Tensor, depth: Tensor, weight: Tensor, r_gray: Tensor, r_depth: 
     gray, depth, weight = gray.detach(), depth.detach(), weight.detach()
     r_gray, r_depth, r_alpha = r_gray.detach(), r_depth.detach(), r_alpha.detach()
     depth = torch.where((depth > 0) & (depth < cfg.depth_max), depth, torch.zeros_like(depth))
-    K = K.to(dev, f32)
+    K = K.detach().to(dev, f32)
     n = _n_levels(gray.shape[1], cfg)
     frames = _frame_levels(gray.to(f32), depth.to(f32), weight.to(f32), K, n, cfg)
-    maps = _reference_maps(r_gray.to(f32), r_depth.to(f32), r_alpha.to(f32), K, n, cfg)
-    levels = [_Level(f, m) for f, m in zip(frames, maps)][::-1]  # coarsest first
+    levels = _levels(frames, _reference_maps(r_gray.to(f32), r_depth.to(f32), r_alpha.to(f32),
+                                             K, n, cfg))
     if keyframe is not None and cfg.keyframe_weight > 0:
         kd = keyframe.depth.detach()
         kd = torch.where(keyframe.valid & (kd < cfg.depth_max), kd, torch.zeros_like(kd))
@@ -404,8 +409,8 @@ def align(gray: Tensor, depth: Tensor, weight: Tensor, r_gray: Tensor, r_depth: 
         kf_maps = _reference_maps(keyframe.gray.detach().to(f32), kd.to(f32),
                                   keyframe.valid.to(f32), K, n_kf, cfg)
         # the same frame pixels, their weight scaled by the term's
-        kf_levels = [_Level(replace(f, weight=f.weight * cfg.keyframe_weight), m)
-                     for f, m in zip(frames, kf_maps)][::-1]
+        kf_levels = _levels([replace(f, weight=f.weight * cfg.keyframe_weight)
+                             for f in frames[:n_kf]], kf_maps)
         first_kf = len(levels) - len(kf_levels)
         A = keyframe.ref_to_kf.to(dev, torch.float64)
         Ad = adjoint8(A)
