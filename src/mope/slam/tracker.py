@@ -310,8 +310,9 @@ def _residuals(lvl: _Level, T: Tensor, ab: Tensor, cfg: TrackingConfig):
     J = torch.empty(2 * N, 8, dtype=x.dtype, device=x.device)
     ie = torch.ones_like(Ic) if cfg.exposure else torch.zeros_like(Ic)
     torch.stack([c / sI for c in JI] + [Ic * ie / sI, ie / sI], -1, out=J[:N])
-    torch.stack([c / sD for c in JD], -1, out=J[N:, :6])
-    J[N:, 6:] = 0
+    zeros = torch.zeros_like(Ic)  # the depth rows do not see the exposure
+    # whole rows into out=: a contiguous slice on every device
+    torch.stack([c / sD for c in JD] + [zeros, zeros], -1, out=J[N:])
     r = torch.empty(2 * N, dtype=x.dtype, device=x.device)
     w = torch.empty_like(r)
     rI = (a * Ic + b - s[0]) / sI
