@@ -72,7 +72,7 @@ def main(argv=None) -> int:
             r = render_map(self.map, g.float(), c.K, c.w, c.h, self.backend)
             from_gt = self.tracker.track(s.rgb_t, s.depth_t, _resize(s.weight, c.hw), r.color,
                                          r.depth, r.alpha, c.K, g.float(),
-                                         self._keyframe_reference(g))
+                                         self._keyframe_references(g))
 
             def mm(pose):
                 d = torch.linalg.inv(g) @ pose.detach().cpu().to(torch.float64)

@@ -33,18 +33,22 @@ def _view(c2w: torch.Tensor, shift_x: float = 0.0):
     return gray.float(), lam.float()
 
 
-def _track(keyframe_weight: float, map_shift: float, keyframe_levels: int = 1) -> float:
-    """Position error (mm) of the tracked frame."""
+def _track(keyframe_weight: float, map_shift: float, keyframe_levels: int = 1,
+           keyframes: int = 1) -> float:
+    """Position error (mm) of the tracked frame, with 1 or 2 keyframes as references."""
     cur = se3_exp(torch.tensor([0.02, -0.01, 0.015, 0.01, -0.02, 0.005], dtype=torch.float64))
     ref = se3_exp(torch.tensor([0.024, -0.006, 0.01, 0.012, -0.017, 0.004], dtype=torch.float64))
-    kf = se3_exp(torch.tensor([-0.03, 0.02, -0.01, -0.01, 0.015, -0.01], dtype=torch.float64))
+    poses = [se3_exp(torch.tensor([-0.03, 0.02, -0.01, -0.01, 0.015, -0.01], dtype=torch.float64)),
+             se3_exp(torch.tensor([0.05, 0.01, 0.02, 0.01, -0.01, 0.02], dtype=torch.float64))]
     g, d = _view(cur)
     rg, rd = _view(ref, map_shift)
-    kg, kd = _view(kf)
     cfg = TrackingConfig(keyframe_weight=keyframe_weight, keyframe_levels=keyframe_levels,
                          iterations=(30, 20, 20), convergence_eps=1e-9)
-    keyframe = KeyframeReference(kg, kd, kd > 0, torch.linalg.inv(kf) @ ref)
-    T, _, _ = align(g, d, torch.ones(H, W), rg, rd, torch.ones(H, W), K.float(), cfg, keyframe)
+    refs = []
+    for kf in poses[:keyframes]:
+        kg, kd = _view(kf)
+        refs.append(KeyframeReference(kg, kd, kd > 0, torch.linalg.inv(kf) @ ref))
+    T, _, _ = align(g, d, torch.ones(H, W), rg, rd, torch.ones(H, W), K.float(), cfg, refs)
     est = ref @ T
     return 1000 * float((est[:3, 3] - cur[:3, 3]).norm())
 
@@ -63,3 +67,12 @@ def test_the_keyframe_term_recovers_the_pose_and_corrects_a_biased_map():
     # on both pyramid levels (128 and 64 px wide here) as well
     assert _track(1.0, 0.0, keyframe_levels=2) < 0.3
     assert _track(20.0, 0.01, keyframe_levels=2) < 0.25 * biased_map
+
+
+def test_two_keyframes_pull_harder_than_one_against_a_biased_map():
+    """Each keyframe adds its own residuals: with two, the biased map's share of the normal
+    equations falls from a half to a third, so the estimate lies closer to the truth."""
+    biased_map = _track(0.0, 0.01)
+    one, two = _track(1.0, 0.01), _track(1.0, 0.01, keyframes=2)
+    assert two < 0.9 * one < 0.9 * biased_map
+    assert _track(1.0, 0.0, keyframes=2) < 0.3  # consistent references: at the truth

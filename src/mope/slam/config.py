@@ -92,9 +92,11 @@ class TrackingConfig:
     depth_weight: float = 1.0
     """lambda_D: weight of the depth term relative to the photometric term."""
     keyframe_weight: float = 1.0
-    """Weight of the residuals against the last keyframe's own image and depth (0: map only)."""
+    """Weight of the residuals against recent keyframes' own images and depth (0: map only)."""
     keyframe_levels: int = 1
     """The keyframe residuals enter this many of the finest pyramid levels."""
+    keyframe_count: int = 1
+    """How many of the most recent keyframes are references, each with its own residuals."""
     robust_kernel: Literal["cauchy", "huber"] = "cauchy"
     """IRLS weight of a normalised residual r: "cauchy" 1 / (1 + (r/k)^2), "huber" min(1, k/|r|)."""
     robust_scale: float = 2.0
@@ -135,6 +137,7 @@ class TrackingConfig:
             "sigma_photo": num(0, lo_open=True), "sigma_depth": num(0, lo_open=True),
             "depth_edge_rel": num(0, lo_open=True), "depth_weight": num(0),
             "keyframe_weight": num(0), "keyframe_levels": count(1, 8),
+            "keyframe_count": count(1, 8),
             "robust_kernel": choice("cauchy", "huber"), "robust_scale": num(0, lo_open=True),
             "depth_residual": choice("point_to_plane", "depth"),
             "alpha_valid": num(0, 1, hi_open=True), "lm_damping": num(0), "exposure": FLAG,

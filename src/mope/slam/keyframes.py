@@ -181,6 +181,10 @@ class KeyframeManager:
         for old in self.keyframes[:-self.cfg.window]:
             old.feats = None
 
+    def recent(self, n: int) -> list[Keyframe]:
+        """The last n keyframes (fewer at the start), oldest first."""
+        return self.keyframes[-n:] if n > 0 else []
+
     def window(self) -> list[Keyframe]:
         """The last W keyframes."""
         return self.keyframes[-self.cfg.window:]

@@ -151,7 +151,7 @@ def _resized(rgb: Tensor, depth: Tensor, hw: tuple[int, int]) -> tuple[Tensor, T
 
 def keyframe_reference(kf: Keyframe, pose_ref: Tensor, hw: tuple[int, int],
                        tau_ins: float) -> KeyframeReference:
-    """A keyframe as the tracker's second reference at resolution hw: its image, its depth
+    """A keyframe as a further reference of the tracker at resolution hw: its image, its depth
     where its posterior p is below tau_ins (the pixels the map could have taken from it), and
     the transform from the render at pose_ref (4,4) c2w to the keyframe's camera."""
     rgb, depth = (kf.rgb, kf.depth) if tuple(kf.depth.shape) == tuple(hw) else \
@@ -442,7 +442,7 @@ class System:
             c, r = self.cam.track, s.render
             weight_t = _resize(s.weight, c.hw)
             track = self.tracker.track(s.rgb_t, s.depth_t, weight_t, r.color, r.depth, r.alpha,
-                                       c.K, s.pose_pred, self._keyframe_reference(s.pose_pred))
+                                       c.K, s.pose_pred, self._keyframe_references(s.pose_pred))
             if track.high_residual and self.motion.last is not None:
                 track = self._retry_from_last_pose(s.rgb_t, s.depth_t, weight_t, track)
             self.tracker.commit(track)
@@ -562,16 +562,17 @@ class System:
         return (semantic_evidence(q, pc.sem_floor, pc.sem_threshold),
                 person_mask(q, self.cfg.semantic.mask_threshold))
 
-    def _keyframe_reference(self, pose_ref: Tensor) -> KeyframeReference | None:
-        """The last keyframe as the tracker's second reference (``tracking.keyframe_weight``):
-        its image, its depth where its posterior says static, at the tracking resolution."""
-        kf = self.keyframes.last
-        # the tracker's one (a, b) maps the frame onto both references, so the keyframe must
+    def _keyframe_references(self, pose_ref: Tensor) -> list[KeyframeReference]:
+        """The last ``tracking.keyframe_count`` keyframes as the tracker's further references
+        (``tracking.keyframe_weight``): their images, their depth where their posterior says
+        static, at the tracking resolution; none when the term is off."""
+        tc = self.tracker.cfg
+        # the tracker's one (a, b) maps the frame onto every reference, so the keyframes must
         # hold the map's brightness (stored exposure-compensated)
-        if kf is None or self.tracker.cfg.keyframe_weight <= 0 or \
-                not self.cfg.mapping.exposure_compensation:
-            return None
-        return keyframe_reference(kf, pose_ref, self.cam.track.hw, self.cfg.permanence.tau_ins)
+        if tc.keyframe_weight <= 0 or not self.cfg.mapping.exposure_compensation:
+            return []
+        return [keyframe_reference(kf, pose_ref, self.cam.track.hw, self.cfg.permanence.tau_ins)
+                for kf in self.keyframes.recent(tc.keyframe_count)]
 
     def _retry_from_last_pose(self, rgb: Tensor, depth: Tensor, weight: Tensor,
                               first: TrackResult) -> TrackResult:
@@ -583,7 +584,7 @@ class System:
         c = self.cam.track
         r = render_map(self.map, last, c.K, c.w, c.h, self.backend)
         second = self.tracker.track(rgb, depth, weight, r.color, r.depth, r.alpha, c.K, last,
-                                    self._keyframe_reference(last))
+                                    self._keyframe_references(last))
         if not second.lost and second.residual < first.residual:
             second.reason = f"retried from the last pose ({first.reason})"
             return second

@@ -19,6 +19,7 @@ The tracked camera-to-world pose is T_pred_c2w @ T.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from enum import Enum
 
@@ -351,7 +352,7 @@ def _solve(Hn: Tensor, gn: Tensor, ab: Tensor, lam: float, cfg: TrackingConfig) 
 
 @dataclass
 class KeyframeReference:
-    """The last keyframe's own image as a second reference of the alignment (its colour in the
+    """A recent keyframe's own image as a further reference of the alignment (its colour in the
     map's brightness, its measured depth), beside the map's render.
 
     gray, depth (H,W) at the tracking resolution (depth 0 = invalid); valid (H,W) bool: pixels
@@ -380,13 +381,13 @@ def adjoint8(A: Tensor) -> Tensor:
 
 def align(gray: Tensor, depth: Tensor, weight: Tensor, r_gray: Tensor, r_depth: Tensor,
           r_alpha: Tensor, K: Tensor, cfg: TrackingConfig,
-          keyframe: KeyframeReference | None = None) -> tuple[Tensor, Tensor, dict]:
+          keyframes: Sequence[KeyframeReference] = ()) -> tuple[Tensor, Tensor, dict]:
     """Dense alignment of the current frame to a render.
 
     Args: gray, depth, weight (H,W) current frame (depth 0 = invalid; weight = (1-p) w);
-    r_gray, r_depth, r_alpha (H,W) render at the reference pose; K (3,3) at (H,W); keyframe:
-    a second reference whose residuals, weighted by ``cfg.keyframe_weight``, enter the same
-    normal equations (through ``adjoint8``), or None.
+    r_gray, r_depth, r_alpha (H,W) render at the reference pose; K (3,3) at (H,W); keyframes:
+    further references (recent keyframes) whose residuals, each weighted by
+    ``cfg.keyframe_weight``, enter the same normal equations (through ``adjoint8``).
     Returns: T (4,4) float64 current-camera -> render-camera, (a, b) exposure, info dict
     (chi2 = weighted mean squared normalised residual, valid = #valid residual pixels at the
     finest level, iterations).
@@ -401,30 +402,35 @@ def align(gray: Tensor, depth: Tensor, weight: Tensor, r_gray: Tensor, r_depth: 
     frames = _frame_levels(gray.to(f32), depth.to(f32), weight.to(f32), K, n, cfg)
     levels = _levels(frames, _reference_maps(r_gray.to(f32), r_depth.to(f32), r_alpha.to(f32),
                                              K, n, cfg))
-    if keyframe is not None and cfg.keyframe_weight > 0:
-        kd = keyframe.depth.detach()
-        kd = torch.where(keyframe.valid & (kd < cfg.depth_max), kd, torch.zeros_like(kd))
+    if keyframes and cfg.keyframe_weight > 0:
         # the finest keyframe_levels only: the coarse levels find the basin, which the map's
-        # render gives as well; the keyframe corrects a sub-pixel bias (and costs as much again)
+        # render gives as well; a keyframe corrects a sub-pixel bias (and costs as much again)
         n_kf = min(cfg.keyframe_levels, n)
-        kf_maps = _reference_maps(keyframe.gray.detach().to(f32), kd.to(f32),
-                                  keyframe.valid.to(f32), K, n_kf, cfg)
-        # the same frame pixels, their weight scaled by the term's
-        kf_levels = _levels([replace(f, weight=f.weight * cfg.keyframe_weight)
-                             for f in frames[:n_kf]], kf_maps)
-        first_kf = len(levels) - len(kf_levels)
-        A = keyframe.ref_to_kf.to(dev, torch.float64)
-        Ad = adjoint8(A)
+        terms = []  # per keyframe: its levels (finest n_kf), render -> keyframe A, Ad(A)
+        for kref in keyframes:
+            kd = kref.depth.detach()
+            kd = torch.where(kref.valid & (kd < cfg.depth_max), kd, torch.zeros_like(kd))
+            kf_maps = _reference_maps(kref.gray.detach().to(f32), kd.to(f32),
+                                      kref.valid.to(f32), K, n_kf, cfg)
+            # the same frame pixels, their weight scaled by the term's
+            kf_levels = _levels([replace(f, weight=f.weight * cfg.keyframe_weight)
+                                 for f in frames[:n_kf]], kf_maps)
+            A = kref.ref_to_kf.to(dev, torch.float64)
+            terms.append((kf_levels, A, adjoint8(A)))
+        first_kf = len(levels) - n_kf
 
         def equations(li: int, T: Tensor, ab: Tensor):
-            if li < first_kf:
-                return _normal_equations(levels[li], T, ab, cfg)
-            ne, ne_k = _normal_equations(levels[li], T, ab, cfg), \
-                _normal_equations(kf_levels[li - first_kf], (A @ T.double()).to(f32), ab, cfg)
-            if ne is None or ne_k is None:
-                return ne if ne_k is None else None
-            Hk, gk = Ad.T @ ne_k[0] @ Ad, Ad.T @ ne_k[1]
-            return ne[0] + Hk, ne[1] + gk, ne[2] + ne_k[2], ne[3] + ne_k[3], ne[4]
+            ne = _normal_equations(levels[li], T, ab, cfg)
+            if li < first_kf or ne is None:
+                return ne
+            Hm, g, chi2, wsum, n_valid = ne
+            for kf_levels, A, Ad in terms:
+                ne_k = _normal_equations(kf_levels[li - first_kf], (A @ T.double()).to(f32),
+                                         ab, cfg)
+                if ne_k is not None:
+                    Hm, g = Hm + Ad.T @ ne_k[0] @ Ad, g + Ad.T @ ne_k[1]
+                    chi2, wsum = chi2 + ne_k[2], wsum + ne_k[3]
+            return Hm, g, chi2, wsum, n_valid
     else:
         def equations(li: int, T: Tensor, ab: Tensor):
             return _normal_equations(levels[li], T, ab, cfg)
@@ -480,7 +486,7 @@ class Tracker:
 
     def track(self, rgb: Tensor, depth: Tensor, weight: Tensor, render_rgb: Tensor,
               render_depth: Tensor, render_alpha: Tensor, K: Tensor, pose_pred_c2w: Tensor,
-              keyframe: KeyframeReference | None = None) -> TrackResult:
+              keyframes: Sequence[KeyframeReference] = ()) -> TrackResult:
         """Track frame t against the render at the predicted pose. rgb (H,W,3), depth (H,W),
         weight (H,W) = (1-p_t) w_t, render_* at ``pose_pred_c2w`` (4,4). Divergence (non-finite
         solution, too few valid pixels, pose jump) returns the prediction with ``lost=True``;
@@ -493,7 +499,7 @@ class Tracker:
         r_rgb = torch.where(a[..., None] > 1e-3, render_rgb.detach() / a.clamp_min(1e-3)[..., None],
                             torch.zeros_like(render_rgb))
         T, ab, info = align(to_gray(rgb), depth, weight, to_gray(r_rgb.clamp(0, 1)), render_depth,
-                            render_alpha, K, cfg, keyframe)
+                            render_alpha, K, cfg, keyframes)
         pose = pose_pred_c2w.to(torch.float64) @ T
         H, W = depth.shape
         frac = info["valid"] / float(H * W)
