@@ -187,11 +187,11 @@ class KeyframeManager:
 
     def window(self) -> list[Keyframe]:
         """The last W keyframes."""
-        return self.keyframes[-self.cfg.window:]
+        return self.recent(self.cfg.window)
 
     def evidence_set(self) -> list[Keyframe]:
         """The bounded set of keyframes used as cleanup evidence (the last ``evidence_keyframes``)."""
-        return self.keyframes[-self.cfg.evidence_keyframes:]
+        return self.recent(self.cfg.evidence_keyframes)
 
     @property
     def final(self) -> int:
