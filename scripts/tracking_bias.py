@@ -8,8 +8,10 @@ frame it then reports, in mm from the true position:
 * ``tracked``  the tracker's result from that prediction (what the run uses),
 * ``from_gt``  the tracker's result when started at the true pose against the map rendered there
   (and the last keyframe, as in a run),
-* ``kf_only``  the tracker's result against the last keyframe's own image and depth alone (the
-  tracker's second reference, ``tracking.keyframe_weight``), started at the keyframe's pose.
+* ``kf_only``  the tracker's result against the recent keyframes' own images and depth alone
+  (the tracker's further references, ``tracking.keyframe_weight`` and ``keyframe_count``): the
+  last keyframe takes the map's place, the ones before it stay further references; started at
+  the last keyframe's pose.
 
 ``from_gt`` far from zero means the alignment's optimum itself lies off the truth (the map's
 rendering, the resolution, the residual model), not its convergence; ``tracked`` ~ ``from_gt``
@@ -81,13 +83,15 @@ def main(argv=None) -> int:
             off_w = from_gt.pose_c2w.detach().cpu().to(torch.float64)[:3, 3] - g[:3, 3]
             v = g[:3, 3] - truth[self._index - 1][:3, 3]
             along = float(off_w @ v) / max(float(v.norm()), 1e-12)
-            kf = self.keyframes.last
-            ref = keyframe_reference(kf, truth[kf.index].to(kf.pose_c2w.device), c.hw,
-                                     cfg.permanence.tau_ins)
+            *before, kf = self.keyframes.recent(cfg.tracking.keyframe_count)
+            g_kf = truth[kf.index].to(kf.pose_c2w.device)
+            ref = keyframe_reference(kf, g_kf, c.hw, cfg.permanence.tau_ins)
             kf_only = self.tracker.track(s.rgb_t, s.depth_t, _resize(s.weight, c.hw),
                                          ref.gray[..., None].expand(-1, -1, 3),
-                                         ref.depth, ref.valid.float(), c.K,
-                                         truth[kf.index].float())
+                                         ref.depth, ref.valid.float(), c.K, g_kf.float(),
+                                         [keyframe_reference(k, g_kf, c.hw,
+                                                             cfg.permanence.tau_ins)
+                                          for k in before])
             shift = _image_shift(to_gray(s.rgb_t), r, cfg.tracking.alpha_valid)
             dshift = _depth_shift(s.depth_t, r, cfg.tracking.alpha_valid)
             kf_mm = float("nan") if kf_only.lost else mm(kf_only.pose_c2w)
@@ -119,7 +123,8 @@ def main(argv=None) -> int:
           + " / ".join(f"{np.nanmean(t):+.3f}" for t in thirds) + ")")
     print(f"its depth against the frame's, px: x {np.nanmean(r[:, 10]):+.3f} "
           f"y {np.nanmean(r[:, 11]):+.3f}")
-    print(f"against the last keyframe's image alone (kf_only), mm: mean {np.nanmean(r[:, 12]):.2f}"
+    print(f"against the recent keyframes' images alone (kf_only, {cfg.tracking.keyframe_count}),"
+          f" mm: mean {np.nanmean(r[:, 12]):.2f}"
           f"   median {np.nanmedian(r[:, 12]):.2f}")
     return 0
 
