@@ -244,17 +244,38 @@ def test_a_lock_left_by_a_killed_process_does_not_block_loading_a_finished_build
     assert (copy / "lock").exists()  # a fresh lock is not touched: a build may hold it
 
 
-def test_only_a_stale_build_lock_is_removed(tmp_path):
-    fresh, old = tmp_path / "fresh", tmp_path / "old"
-    fresh.touch()
+def test_a_stale_build_lock_is_removed_at_once(tmp_path):
+    old = tmp_path / "old"
     old.touch()
     t = time.time() - _native.STALE_LOCK_S - 10
     os.utime(old, (t, t))
-    _native._remove_stale_lock(fresh)
     with pytest.warns(RuntimeWarning, match="left by a killed process"):
-        _native._remove_stale_lock(old)
-    _native._remove_stale_lock(tmp_path / "none")  # no lock: nothing to do
-    assert fresh.exists() and not old.exists()
+        _native._wait_for_build_lock(old, poll_s=0.01)
+    assert not old.exists()
+    _native._wait_for_build_lock(tmp_path / "none")  # no lock: nothing to do
+
+
+def test_a_fresh_build_lock_is_waited_for_and_said(tmp_path, capfd):
+    """A lock another process holds: the wait says so once and ends when the lock goes."""
+    import threading
+
+    fresh = tmp_path / "lock"
+    fresh.touch()
+    threading.Timer(0.3, fresh.unlink).start()  # the other process finishes its build
+    _native._wait_for_build_lock(fresh, poll_s=0.02)
+    err = capfd.readouterr().err
+    assert err.count("waiting for the build lock") == 1 and str(fresh) in err
+
+
+def test_a_fresh_lock_left_by_a_killed_build_is_removed_once_stale(tmp_path, monkeypatch):
+    """A lock nobody releases: waited for until it is STALE_LOCK_S old, then removed (torch's own
+    wait for it would never end)."""
+    monkeypatch.setattr(_native, "STALE_LOCK_S", 0.3)
+    fresh = tmp_path / "lock"
+    fresh.touch()
+    with pytest.warns(RuntimeWarning, match="left by a killed process"):
+        _native._wait_for_build_lock(fresh, poll_s=0.02)
+    assert not fresh.exists()
 
 
 def test_trim_heap_gives_freed_heap_pages_back(monkeypatch):

@@ -14,7 +14,8 @@ A finished build is imported directly, without torch's builder: its lock is a ba
 process killed while holding it leaves behind, and every later ``load`` would wait for it forever
 (measured: a run killed while loading the kernel hung the next run with no output). The hash
 covers everything the build depends on, so a finished build in the directory is the right one.
-A lock older than ``STALE_LOCK_S`` (a build takes ~1 min) is removed before building.
+Before building, a lock in the way is waited for, with a message (another process may be building
+the same kernel), and removed once it is older than ``STALE_LOCK_S`` (a build takes ~1 min).
 """
 
 from __future__ import annotations
@@ -123,8 +124,9 @@ def load_extension(name: str, sources: Sequence[Path], extra_cflags: Sequence[st
             from torch.utils.cpp_extension import load  # heavy import, only when building
 
             d.mkdir(parents=True, exist_ok=True)
-            _remove_stale_lock(d / "lock")
-            mod = load(name=f"{name}_{d.name}", sources=[str(s) for s in sources],
+            _wait_for_build_lock(d / "lock")
+            # the process that held the lock may have finished this very build
+            mod = _import_built(f"{name}_{d.name}", d) or load(name=f"{name}_{d.name}", sources=[str(s) for s in sources],
                        extra_cflags=list(extra_cflags), extra_include_paths=[str(INCLUDE_DIR)],
                        build_directory=str(d), verbose=False)
         _modules[name] = mod
@@ -146,15 +148,28 @@ def _import_built(module_name: str, d: Path):
         return None
 
 
-def _remove_stale_lock(lock: Path) -> None:
-    try:
-        age = time.time() - lock.stat().st_mtime
-    except FileNotFoundError:
-        return
-    if age > STALE_LOCK_S:
-        warnings.warn(f"removing the build lock {lock} ({age:.0f} s old: left by a killed "
-                      f"process)", RuntimeWarning, stacklevel=3)
-        lock.unlink(missing_ok=True)
+def _wait_for_build_lock(lock: Path, poll_s: float = 1.0) -> None:
+    """Return once ``lock`` is gone: wait while it is younger than ``STALE_LOCK_S`` (another
+    process is building; said once on stderr), remove it once older (a killed process left it,
+    and torch's own wait for it would never end)."""
+    told = False
+    while True:
+        try:
+            age = time.time() - lock.stat().st_mtime
+        except FileNotFoundError:
+            return
+        if age > STALE_LOCK_S:
+            warnings.warn(f"removing the build lock {lock} ({age:.0f} s old: left by a killed "
+                          f"process)", RuntimeWarning, stacklevel=3)
+            lock.unlink(missing_ok=True)
+            return
+        if not told:
+            print(f"mope: waiting for the build lock {lock}: another process is building this "
+                  f"kernel, or one was killed while building (then the lock is removed when it "
+                  f"is {STALE_LOCK_S:.0f} s old; remove it yourself if no other mope runs)",
+                  file=sys.stderr, flush=True)
+            told = True
+        time.sleep(poll_s)
 
 
 @functools.lru_cache(maxsize=1)
