@@ -259,10 +259,16 @@ def test_a_fresh_build_lock_is_waited_for_and_said(tmp_path, capfd):
     """A lock another process holds: the wait says so once and ends when the lock goes."""
     import threading
 
+    import warnings
+
     fresh = tmp_path / "lock"
     fresh.touch()
     threading.Timer(0.3, fresh.unlink).start()  # the other process finishes its build
-    _native._wait_for_build_lock(fresh, poll_s=0.02)
+    t0 = time.monotonic()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a fresh lock must not be removed as stale
+        _native._wait_for_build_lock(fresh, poll_s=0.02)
+    assert time.monotonic() - t0 >= 0.25  # it waited for the holder
     err = capfd.readouterr().err
     assert err.count("waiting for the build lock") == 1 and str(fresh) in err
 
@@ -273,9 +279,26 @@ def test_a_fresh_lock_left_by_a_killed_build_is_removed_once_stale(tmp_path, mon
     monkeypatch.setattr(_native, "STALE_LOCK_S", 0.3)
     fresh = tmp_path / "lock"
     fresh.touch()
+    t0 = time.monotonic()
     with pytest.warns(RuntimeWarning, match="left by a killed process"):
         _native._wait_for_build_lock(fresh, poll_s=0.02)
-    assert not fresh.exists()
+    assert time.monotonic() - t0 >= 0.25 and not fresh.exists()
+
+
+def test_a_stale_lock_replaced_meanwhile_is_left_alone(tmp_path):
+    """Two waiters on one stale lock: the first removes it and takes a fresh one; the second,
+    holding the stale lock's stat, must not remove the fresh one."""
+    lock = tmp_path / "lock"
+    lock.touch()
+    t = time.time() - _native.STALE_LOCK_S - 10
+    os.utime(lock, (t, t))
+    seen = lock.stat()
+    lock.unlink()
+    lock.touch()  # the first waiter's build holds it now
+    _native._remove_if_unchanged(lock, seen)
+    assert lock.exists()
+    _native._remove_if_unchanged(lock, lock.stat())
+    assert not lock.exists()
 
 
 def test_trim_heap_gives_freed_heap_pages_back(monkeypatch):

@@ -126,9 +126,10 @@ def load_extension(name: str, sources: Sequence[Path], extra_cflags: Sequence[st
             d.mkdir(parents=True, exist_ok=True)
             _wait_for_build_lock(d / "lock")
             # the process that held the lock may have finished this very build
-            mod = _import_built(f"{name}_{d.name}", d) or load(name=f"{name}_{d.name}", sources=[str(s) for s in sources],
-                       extra_cflags=list(extra_cflags), extra_include_paths=[str(INCLUDE_DIR)],
-                       build_directory=str(d), verbose=False)
+            mod = _import_built(f"{name}_{d.name}", d) or load(
+                name=f"{name}_{d.name}", sources=[str(s) for s in sources],
+                extra_cflags=list(extra_cflags), extra_include_paths=[str(INCLUDE_DIR)],
+                build_directory=str(d), verbose=False)
         _modules[name] = mod
         return mod
 
@@ -151,17 +152,20 @@ def _import_built(module_name: str, d: Path):
 def _wait_for_build_lock(lock: Path, poll_s: float = 1.0) -> None:
     """Return once ``lock`` is gone: wait while it is younger than ``STALE_LOCK_S`` (another
     process is building; said once on stderr), remove it once older (a killed process left it,
-    and torch's own wait for it would never end)."""
+    and torch's own wait for it would never end). A process that takes the lock between this
+    return and torch's own ``load`` and is then killed still hangs that ``load``; the window is
+    the few milliseconds between the two."""
     told = False
     while True:
         try:
-            age = time.time() - lock.stat().st_mtime
+            st = lock.stat()
         except FileNotFoundError:
             return
+        age = time.time() - st.st_mtime
         if age > STALE_LOCK_S:
+            _remove_if_unchanged(lock, st)
             warnings.warn(f"removing the build lock {lock} ({age:.0f} s old: left by a killed "
                           f"process)", RuntimeWarning, stacklevel=3)
-            lock.unlink(missing_ok=True)
             return
         if not told:
             print(f"mope: waiting for the build lock {lock}: another process is building this "
@@ -170,6 +174,17 @@ def _wait_for_build_lock(lock: Path, poll_s: float = 1.0) -> None:
                   file=sys.stderr, flush=True)
             told = True
         time.sleep(poll_s)
+
+
+def _remove_if_unchanged(lock: Path, seen: os.stat_result) -> None:
+    """Remove ``lock`` only if it is still the file ``seen`` (same inode and mtime): another
+    process waiting on the same stale lock may have removed it and taken a fresh one since."""
+    try:
+        st = lock.stat()
+    except FileNotFoundError:
+        return
+    if (st.st_ino, st.st_mtime_ns) == (seen.st_ino, seen.st_mtime_ns):
+        lock.unlink(missing_ok=True)
 
 
 @functools.lru_cache(maxsize=1)
