@@ -7,7 +7,7 @@ frame it then reports, in mm from the true position:
 * ``pred``     the constant-velocity prediction,
 * ``tracked``  the tracker's result from that prediction (what the run uses),
 * ``from_gt``  the tracker's result when started at the true pose against the map rendered there
-  (and the last keyframe, as in a run),
+  (and the recent keyframes, as in a run),
 * ``kf_only``  the tracker's result against the recent keyframes' own images and depth alone
   (the tracker's further references, ``tracking.keyframe_weight`` and ``keyframe_count``): the
   last keyframe takes the map's place, the ones before it stay further references; started at
@@ -70,11 +70,12 @@ def main(argv=None) -> int:
             if s.first or s.state.lost:
                 return
             g = truth[self._index]
+            gd = g.to(self.device)
             c = self.cam.track
-            r = render_map(self.map, g.float(), c.K, c.w, c.h, self.backend)
+            r = render_map(self.map, gd.float(), c.K, c.w, c.h, self.backend)
             from_gt = self.tracker.track(s.rgb_t, s.depth_t, _resize(s.weight, c.hw), r.color,
-                                         r.depth, r.alpha, c.K, g.float(),
-                                         self._keyframe_references(g))
+                                         r.depth, r.alpha, c.K, gd.float(),
+                                         self._keyframe_references(gd))
 
             def mm(pose):
                 d = torch.linalg.inv(g) @ pose.detach().cpu().to(torch.float64)
@@ -84,6 +85,8 @@ def main(argv=None) -> int:
             v = g[:3, 3] - truth[self._index - 1][:3, 3]
             along = float(off_w @ v) / max(float(v.norm()), 1e-12)
             *before, kf = self.keyframes.recent(cfg.tracking.keyframe_count)
+            if not self._keyframe_references(gd):  # the run's rule: the term is off
+                before = []
             g_kf = truth[kf.index].to(kf.pose_c2w.device)
             ref = keyframe_reference(kf, g_kf, c.hw, cfg.permanence.tau_ins)
             kf_only = self.tracker.track(s.rgb_t, s.depth_t, _resize(s.weight, c.hw),
