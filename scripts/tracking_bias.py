@@ -73,9 +73,9 @@ def main(argv=None) -> int:
             gd = g.to(self.device)
             c = self.cam.track
             r = render_map(self.map, gd.float(), c.K, c.w, c.h, self.backend)
+            refs = self._keyframe_references(gd)
             from_gt = self.tracker.track(s.rgb_t, s.depth_t, _resize(s.weight, c.hw), r.color,
-                                         r.depth, r.alpha, c.K, gd.float(),
-                                         self._keyframe_references(gd))
+                                         r.depth, r.alpha, c.K, gd.float(), refs)
 
             def mm(pose):
                 d = torch.linalg.inv(g) @ pose.detach().cpu().to(torch.float64)
@@ -85,7 +85,7 @@ def main(argv=None) -> int:
             v = g[:3, 3] - truth[self._index - 1][:3, 3]
             along = float(off_w @ v) / max(float(v.norm()), 1e-12)
             *before, kf = self.keyframes.recent(cfg.tracking.keyframe_count)
-            if not self._keyframe_references(gd):  # the run's rule: the term is off
+            if not refs:  # the run's rule: the keyframe term is off
                 before = []
             g_kf = truth[kf.index].to(kf.pose_c2w.device)
             ref = keyframe_reference(kf, g_kf, c.hw, cfg.permanence.tau_ins)

@@ -406,15 +406,15 @@ def align(gray: Tensor, depth: Tensor, weight: Tensor, r_gray: Tensor, r_depth: 
         # the finest keyframe_levels only: the coarse levels find the basin, which the map's
         # render gives as well; a keyframe corrects a sub-pixel bias (and costs as much again)
         n_kf = min(cfg.keyframe_levels, n)
+        # the same frame pixels for every keyframe, their weight scaled by the term's
+        kf_frames = [replace(f, weight=f.weight * cfg.keyframe_weight) for f in frames[:n_kf]]
         terms = []  # per keyframe: its levels (finest n_kf), render -> keyframe A, Ad(A)
         for kref in keyframes:
             kd = kref.depth.detach()
             kd = torch.where(kref.valid & (kd < cfg.depth_max), kd, torch.zeros_like(kd))
             kf_maps = _reference_maps(kref.gray.detach().to(f32), kd.to(f32),
                                       kref.valid.to(f32), K, n_kf, cfg)
-            # the same frame pixels, their weight scaled by the term's
-            kf_levels = _levels([replace(f, weight=f.weight * cfg.keyframe_weight)
-                                 for f in frames[:n_kf]], kf_maps)
+            kf_levels = _levels(kf_frames, kf_maps)
             A = kref.ref_to_kf.to(dev, torch.float64)
             terms.append((kf_levels, A, adjoint8(A)))
         first_kf = len(levels) - n_kf
