@@ -9,7 +9,7 @@ import torch
 
 from mope.geometry import se3_exp
 from mope.slam.config import TrackingConfig
-from mope.slam.tracker import KeyframeReference, align
+from mope.slam.tracker import KeyframeReference, Tracker, align
 
 H, W = 96, 128
 K = torch.tensor([[110.0, 0, 64.0], [0, 110.0, 48.0], [0, 0, 1.0]], dtype=torch.float64)
@@ -76,3 +76,47 @@ def test_two_keyframes_pull_harder_than_one_against_a_biased_map():
     one, two = _track(1.0, 0.01), _track(1.0, 0.01, keyframes=2)
     assert two < 0.9 * one < 0.9 * biased_map
     assert _track(1.0, 0.0, keyframes=2) < 0.3  # consistent references: at the truth
+
+
+def test_the_tracker_builds_a_keyframes_maps_once_and_drops_them_with_the_keyframe(monkeypatch):
+    """A keyframe reference with a key has its maps built on the first frame it serves and
+    reused after (the same pose to the bit as maps built afresh); a keyframe no longer among
+    the references is forgotten."""
+    from mope.slam import tracker as tracker_mod
+
+    built = []
+    real = tracker_mod.keyframe_maps
+    monkeypatch.setattr(tracker_mod, "keyframe_maps",
+                        lambda kref, *a: built.append(kref.key) or real(kref, *a))
+    cur = se3_exp(torch.tensor([0.02, -0.01, 0.015, 0.01, -0.02, 0.005], dtype=torch.float64))
+    ref = se3_exp(torch.tensor([0.024, -0.006, 0.01, 0.012, -0.017, 0.004], dtype=torch.float64))
+    kfs = [se3_exp(torch.tensor(x, dtype=torch.float64)) for x in
+           ([-0.03, 0.02, -0.01, -0.01, 0.015, -0.01], [0.05, 0.01, 0.02, 0.01, -0.01, 0.02])]
+    g, d = _view(cur)
+    rg, rd = _view(ref, 0.01)
+    rgb = g[..., None].expand(H, W, 3)
+
+    pose_of = {None: kfs, 3: kfs[0], 7: kfs[1], 9: kfs[0]}
+
+    def refs(keys):
+        out = []
+        for i, key in enumerate(keys):
+            kf = kfs[i] if key is None else pose_of[key]
+            kg, kd = _view(kf)
+            out.append(KeyframeReference(kg, kd, kd > 0, torch.linalg.inv(kf) @ ref, key))
+        return out
+
+    def track(tr, keys):
+        return tr.track(rgb, d, torch.ones(H, W), rg[..., None].expand(H, W, 3), rd,
+                        torch.ones(H, W), K.float(), ref, refs(keys)).pose_c2w
+
+    fresh = track(Tracker(TrackingConfig()), [None, None])
+    assert built == [None, None]   # no key: built in align, every call
+    built.clear()
+    tr = Tracker(TrackingConfig())
+    first, again = track(tr, [3, 7]), track(tr, [3, 7])
+    assert built == [3, 7]         # once per keyframe
+    assert torch.equal(first, fresh) and torch.equal(again, fresh)
+    built.clear()
+    track(tr, [7, 9])              # keyframe 3 left, 9 came: only 9 is built
+    assert built == [9] and sorted(tr._kf_maps) == [7, 9]

@@ -37,17 +37,22 @@ def so3_exp(phi: Tensor) -> Tensor:
 def se3_exp(xi: Tensor) -> Tensor:
     """(..., 6) tangent (rho, phi) -> (..., 4, 4) pose."""
     rho, phi = xi[..., :3], xi[..., 3:]
+    # Rodrigues' coefficients shared by R (as ``so3_exp``) and V: the tracker calls this once per
+    # step on a single vector, where each tensor op costs more than its arithmetic
     theta2 = (phi * phi).sum(-1, keepdim=True)[..., None]
     theta = theta2.clamp_min(1e-24).sqrt()
     small = theta2 < 1e-8
     K = skew(phi)
+    KK = K @ K
     eye = torch.eye(3, dtype=xi.dtype, device=xi.device).expand_as(K)
+    sin = torch.sin(theta)
+    a = torch.where(small, 1 - theta2 / 6, sin / theta)
     b = torch.where(small, 0.5 - theta2 / 24, (1 - torch.cos(theta)) / theta2.clamp_min(1e-24))
     c = torch.where(small, 1.0 / 6 - theta2 / 120,
-                    (theta - torch.sin(theta)) / (theta2 * theta).clamp_min(1e-36))
-    V = eye + b * K + c * (K @ K)
+                    (theta - sin) / (theta2 * theta).clamp_min(1e-36))
+    V = eye + b * K + c * KK
     T = torch.zeros(*xi.shape[:-1], 4, 4, dtype=xi.dtype, device=xi.device)
-    T[..., :3, :3] = so3_exp(phi)
+    T[..., :3, :3] = eye + a * K + b * KK
     T[..., :3, 3] = (V @ rho[..., None])[..., 0]
     T[..., 3, 3] = 1
     return T

@@ -158,7 +158,7 @@ def keyframe_reference(kf: Keyframe, pose_ref: Tensor, hw: tuple[int, int],
         _resized(kf.rgb, kf.depth, hw)
     valid = (depth > 0) & (_resize(kf.p, hw) < tau_ins)
     ref_to_kf = torch.linalg.inv(kf.pose_c2w.to(torch.float64)) @ pose_ref.to(torch.float64)
-    return KeyframeReference(to_gray(rgb), depth, valid, ref_to_kf.to(depth.device))
+    return KeyframeReference(to_gray(rgb), depth, valid, ref_to_kf.to(depth.device), kf.index)
 
 
 @dataclass(frozen=True)

@@ -106,7 +106,7 @@ class _Frame:
 
     hw: tuple[int, int]
     K: Tensor  # (3,3) at this level
-    X: Tensor  # (N,3) back-projected at the pixel centres, current camera
+    X: Tensor  # (3,N) back-projected at the pixel centres, current camera (one row per axis)
     gray: Tensor  # (N,)
     weight: Tensor  # (N,) (1 - p) w
     sigma_d: Tensor  # (N,) the measured depth's noise sigma_D(z) (constant in xi)
@@ -148,7 +148,7 @@ def _frame_levels(gray, depth, weight, K, n_levels: int, cfg: TrackingConfig) ->
         u = idx - v * W
         z = d.reshape(-1)[idx]
         X = torch.stack([((u + 0.5) - K[0, 2]) / K[0, 0] * z,
-                         ((v + 0.5) - K[1, 2]) / K[1, 1] * z, z], -1)
+                         ((v + 0.5) - K[1, 2]) / K[1, 1] * z, z])
         out.append(_Frame((H, W), K, X, gray.reshape(-1)[idx], weight.reshape(-1)[idx],
                           cfg.sigma_depth * z.clamp_min(0.5) ** 2))
     return out
@@ -252,23 +252,26 @@ def _normal_equations(lvl: _Level, T: Tensor, ab: Tensor, cfg: TrackingConfig):
     if res is None:
         return None
     J, r, w, n_valid = res
-    Jw = J * w[:, None]
-    return (Jw.T @ J).double(), (Jw.T @ r).double(), float((w * r * r).sum()), float(w.sum()), \
+    Jt = J.T  # (8, 2N) contiguous, as _residuals builds it
+    Jw = Jt * w
+    return (Jw @ J).double(), (Jw @ r).double(), float((w * r * r).sum()), float(w.sum()), \
         n_valid
 
 
 def _residuals(lvl: _Level, T: Tensor, ab: Tensor, cfg: TrackingConfig):
     """Stacked normalised residuals of one level at the estimate (T (4,4), ab (2,)): J (2N,8)
-    (d r / d (xi, a, b), xi a left perturbation of T), r (2N,), IRLS weights w (2N,), #valid
+    (d r / d (xi, a, b), xi a left perturbation of T; the transposed view of a contiguous
+    (8, 2N)), r (2N,), IRLS weights w (2N,), #valid
     pixels; photometric rows first, then geometric. None when no pixel has depth and weight."""
     fr = lvl.frame
-    if fr.X.shape[0] == 0:
+    if fr.X.shape[1] == 0:
         return None
     H_img, W_img = fr.hw
     K = fr.K
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    Xp = fr.X @ T[:3, :3].T + T[:3, 3]
-    x, y, zp = Xp.unbind(-1)
+    # (3,3) @ (3,N): BLAS is fast this way round, not as (N,3) @ (3,3)
+    Xp = torch.addmm(T[:3, 3:], T[:3, :3], fr.X)
+    x, y, zp = Xp.unbind(0)
     front = zp > 1e-3
     zs = torch.where(front, zp, torch.ones_like(zp))
     uv = torch.stack([fx * x / zs + cx, fy * y / zs + cy], -1)
@@ -308,17 +311,20 @@ def _residuals(lvl: _Level, T: Tensor, ab: Tensor, cfg: TrackingConfig):
     sD = fr.sigma_d
     a, b = ab[0], ab[1]
     Ic = fr.gray
-    J = torch.empty(2 * N, 8, dtype=x.dtype, device=x.device)
+    # J built as its transpose (8, 2N), one contiguous row segment per column: far cheaper to
+    # fill and to multiply than a (2N, 8) array interleaved column by column
+    Jt = torch.empty(8, 2 * N, dtype=x.dtype, device=x.device)
     ie = torch.ones_like(Ic) if cfg.exposure else torch.zeros_like(Ic)
-    torch.stack([c / sI for c in JI] + [Ic * ie / sI, ie / sI], -1, out=J[:N])
-    zeros = torch.zeros_like(Ic)  # the depth rows do not see the exposure
-    # whole rows into out=: a contiguous slice on every device
-    torch.stack([c / sD for c in JD] + [zeros, zeros], -1, out=J[N:])
+    for i, c in enumerate(JI + [Ic * ie, ie]):
+        torch.div(c, sI, out=Jt[i, :N])
+    for i, c in enumerate(JD):
+        torch.div(c, sD, out=Jt[i, N:])
+    Jt[6:, N:] = 0  # the depth rows do not see the exposure
     r = torch.empty(2 * N, dtype=x.dtype, device=x.device)
     w = torch.empty_like(r)
     rI = (a * Ic + b - s[0]) / sI
     if cfg.depth_residual == "point_to_plane":
-        rD = (nrm * (Xp.T - s[5:8])).sum(0) / sD
+        rD = (nrm * (Xp - s[5:8])).sum(0) / sD
     else:
         rD = (s[5] - zp) / sD
     k, kern = cfg.robust_scale, cfg.robust_kernel
@@ -327,7 +333,7 @@ def _residuals(lvl: _Level, T: Tensor, ab: Tensor, cfg: TrackingConfig):
     zero = torch.zeros((), dtype=x.dtype, device=x.device)
     torch.where(valid_I, rI, zero, out=r[:N])
     torch.where(valid_D, rD, zero, out=r[N:])
-    return J, r, w, int((valid_I | valid_D).sum())
+    return Jt.T, r, w, int((valid_I | valid_D).sum())
 
 
 def _solve(Hn: Tensor, gn: Tensor, ab: Tensor, lam: float, cfg: TrackingConfig) -> Tensor | None:
@@ -364,6 +370,22 @@ class KeyframeReference:
     depth: Tensor
     valid: Tensor
     ref_to_kf: Tensor
+    key: int | None = None
+    """The keyframe's identity (its frame index): ``Tracker`` keeps the reference's maps under it
+    from frame to frame, as a keyframe's images do not change; None builds them per call."""
+    maps: list[Tensor] | None = None
+    """Its ``keyframe_maps``, when already built."""
+
+
+def keyframe_maps(kref: KeyframeReference, K: Tensor, n_levels: int,
+                  cfg: TrackingConfig) -> list[Tensor]:
+    """A keyframe reference's maps (``_Level.maps``) at its finest n_levels, finest first, K
+    (3,3) float32 at its resolution: its valid depth below ``depth_max``."""
+    f32 = torch.float32
+    kd = kref.depth.detach()
+    kd = torch.where(kref.valid & (kd < cfg.depth_max), kd, torch.zeros_like(kd))
+    return _reference_maps(kref.gray.detach().to(f32), kd.to(f32), kref.valid.to(f32), K,
+                           n_levels, cfg)
 
 
 def adjoint8(A: Tensor) -> Tensor:
@@ -410,10 +432,7 @@ def align(gray: Tensor, depth: Tensor, weight: Tensor, r_gray: Tensor, r_depth: 
         kf_frames = [replace(f, weight=f.weight * cfg.keyframe_weight) for f in frames[:n_kf]]
         terms = []  # per keyframe: its levels (finest n_kf), render -> keyframe A, Ad(A)
         for kref in keyframes:
-            kd = kref.depth.detach()
-            kd = torch.where(kref.valid & (kd < cfg.depth_max), kd, torch.zeros_like(kd))
-            kf_maps = _reference_maps(kref.gray.detach().to(f32), kd.to(f32),
-                                      kref.valid.to(f32), K, n_kf, cfg)
+            kf_maps = kref.maps if kref.maps is not None else keyframe_maps(kref, K, n_kf, cfg)
             kf_levels = _levels(kf_frames, kf_maps)
             A = kref.ref_to_kf.to(dev, torch.float64)
             terms.append((kf_levels, A, adjoint8(A)))
@@ -422,7 +441,7 @@ def align(gray: Tensor, depth: Tensor, weight: Tensor, r_gray: Tensor, r_depth: 
         def equations(li: int, T: Tensor, ab: Tensor):
             ne = _normal_equations(levels[li], T, ab, cfg)
             if li < first_kf or ne is None:
-                return ne
+                return ne, ne
             Hm, g, chi2, wsum, n_valid = ne
             for kf_levels, A, Ad in terms:
                 ne_k = _normal_equations(kf_levels[li - first_kf], (A @ T.double()).to(f32),
@@ -430,17 +449,19 @@ def align(gray: Tensor, depth: Tensor, weight: Tensor, r_gray: Tensor, r_depth: 
                 if ne_k is not None:
                     Hm, g = Hm + Ad.T @ ne_k[0] @ Ad, g + Ad.T @ ne_k[1]
                     chi2, wsum = chi2 + ne_k[2], wsum + ne_k[3]
-            return Hm, g, chi2, wsum, n_valid
+            return (Hm, g, chi2, wsum, n_valid), ne
     else:
         def equations(li: int, T: Tensor, ab: Tensor):
-            return _normal_equations(levels[li], T, ab, cfg)
+            ne = _normal_equations(levels[li], T, ab, cfg)
+            return ne, ne
     T = torch.eye(4, dtype=torch.float64, device=dev)
     ab = torch.tensor([1.0, 0.0], dtype=torch.float64, device=dev)
     iters = list(cfg.iterations)[-len(levels):] if len(levels) <= len(cfg.iterations) else \
         [cfg.iterations[0]] * (len(levels) - len(cfg.iterations)) + list(cfg.iterations)
     total_it = 0
+    # per level: the equations at (T, ab) with every reference, and the map's render alone
     for li in range(len(levels)):
-        ne = equations(li, T.to(f32), ab.to(f32))
+        ne, ne_map = equations(li, T.to(f32), ab.to(f32))
         lam = cfg.lm_damping
         for _ in range(iters[li]):
             if ne is None:
@@ -453,11 +474,11 @@ def align(gray: Tensor, depth: Tensor, weight: Tensor, r_gray: Tensor, r_depth: 
                 break
             T_new = se3_exp(delta[:6]) @ T
             ab_new = ab + delta[6:]
-            ne_new = equations(li, T_new.to(f32), ab_new.to(f32))
+            ne_new, ne_map_new = equations(li, T_new.to(f32), ab_new.to(f32))
             total_it += 1
             # Levenberg-Marquardt: accept only steps that lower the mean weighted residual
             if ne_new is not None and ne_new[3] > 0 and ne_new[2] / ne_new[3] <= chi2 / wsum:
-                T, ab, ne = T_new, ab_new, ne_new
+                T, ab, ne, ne_map = T_new, ab_new, ne_new, ne_map_new
                 lam = max(lam * 0.3, 1e-7)
                 if float(delta[:6].norm()) < cfg.convergence_eps:
                     break
@@ -465,13 +486,12 @@ def align(gray: Tensor, depth: Tensor, weight: Tensor, r_gray: Tensor, r_depth: 
                 lam *= 10.0
                 if lam > 1e4:
                     break
-    # final residual at the finest level
-    # the map's residual alone: the divergence tests and the retry compare it across frames and
-    # hypotheses, and it is defined whether or not a keyframe term was used
-    ne = _normal_equations(levels[-1], T.to(f32), ab.to(f32), cfg)
+    # the final residual: the finest level's at (T, ab), of the map's render alone (the
+    # divergence tests and the retry compare it across frames and hypotheses, and it is defined
+    # whether or not a keyframe term was used)
     info = {"chi2": float("inf"), "valid": 0, "iterations": total_it}
-    if ne is not None:
-        _, _, chi2, wsum, n_valid = ne
+    if ne_map is not None:
+        _, _, chi2, wsum, n_valid = ne_map
         info = {"chi2": chi2 / max(wsum, 1e-12), "valid": n_valid, "iterations": total_it}
     return T, ab, info
 
@@ -483,6 +503,7 @@ class Tracker:
         self.cfg = cfg
         self.history: list[float] = []
         self.consecutive_lost = 0
+        self._kf_maps: dict[int, list[Tensor]] = {}  # keyframe key -> its maps (last call's)
 
     def track(self, rgb: Tensor, depth: Tensor, weight: Tensor, render_rgb: Tensor,
               render_depth: Tensor, render_alpha: Tensor, K: Tensor, pose_pred_c2w: Tensor,
@@ -499,7 +520,7 @@ class Tracker:
         r_rgb = torch.where(a[..., None] > 1e-3, render_rgb.detach() / a.clamp_min(1e-3)[..., None],
                             torch.zeros_like(render_rgb))
         T, ab, info = align(to_gray(rgb), depth, weight, to_gray(r_rgb.clamp(0, 1)), render_depth,
-                            render_alpha, K, cfg, keyframes)
+                            render_alpha, K, cfg, self._with_maps(keyframes, K, depth))
         pose = pose_pred_c2w.to(torch.float64) @ T
         H, W = depth.shape
         frac = info["valid"] / float(H * W)
@@ -525,6 +546,27 @@ class Tracker:
         return TrackResult(pose_pred_c2w.to(torch.float64).clone() if lost else pose, lost, reason,
                            info["chi2"], frac, (float(ab[0]), float(ab[1])), info["iterations"],
                            {"jump_t": jump_t, "jump_r_deg": jump_r}, high)
+
+    def _with_maps(self, keyframes: Sequence[KeyframeReference], K: Tensor,
+                   depth: Tensor) -> list[KeyframeReference]:
+        """The keyframes with their maps, built once per keyframe key and kept while that
+        keyframe is still a reference (the maps cost about as much as one residual pass)."""
+        if not keyframes or self.cfg.keyframe_weight <= 0:
+            return list(keyframes)
+        n_kf = min(self.cfg.keyframe_levels, _n_levels(depth.shape[1], self.cfg))
+        K = K.detach().to(depth.device, torch.float32)  # as ``align`` takes it
+        kept, out = {}, []
+        for kref in keyframes:
+            if kref.key is None or kref.maps is not None:
+                out.append(kref)
+                continue
+            maps = self._kf_maps.get(kref.key)
+            if maps is None:
+                maps = keyframe_maps(kref, K, n_kf, self.cfg)
+            kept[kref.key] = maps
+            out.append(replace(kref, maps=maps))
+        self._kf_maps = kept
+        return out
 
     def commit(self, result: TrackResult) -> None:
         """Record the result the caller keeps: its residual enters the running median (so the
