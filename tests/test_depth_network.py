@@ -149,6 +149,14 @@ def test_a_run_with_a_depth_network_times_its_own_stage(tmp_path):
     s0, t0 = m["depth_alignment"]["first"]
     assert t0 == 0.0 and s0 == pytest.approx(1 / (2.0 * float(np.median(pred0))), rel=1e-5)
     assert res["timing"]["ms_per_frame"]["depth"] == t["ms_per_frame"]["depth"]
+    # frames.csv holds each frame's (s, t) of metrics.json and its depth stage time
+    from mope.slam.outputs import read_frame_log
+
+    rows = read_frame_log(tmp_path / "run" / "frames.csv")
+    assert [float(r["depth_s"]) for r in rows] == pytest.approx(m["depth_alignment"]["s"], rel=1e-5)
+    assert [float(r["depth_t"]) for r in rows] == pytest.approx(m["depth_alignment"]["t"],
+                                                                rel=1e-5, abs=1e-9)
+    assert all(float(r["depth_ms"]) > 0 for r in rows)
     rgbd = run_slam(seq, tmp_path / "rgbd", apply_overrides(SlamConfig(), fast), progress=False)
     assert rgbd["timing"]["ms_per_frame"]["depth"] == 0.0
     assert rgbd["metrics"]["ate_align"] == "se3" and "depth_alignment" not in rgbd["metrics"]

@@ -76,7 +76,14 @@ def _poses(out: Path) -> int:
 
 
 def _same_outputs(a: Path, b: Path) -> None:
+    from mope.slam.outputs import read_frame_log
+
     assert (a / "traj_est.txt").read_bytes() == (b / "traj_est.txt").read_bytes()
+    # frames.csv: every frame once, in order, as the uninterrupted run logged it (times aside)
+    ra, rb = (read_frame_log(x / "frames.csv") for x in (a, b))
+    assert [int(r["frame"]) for r in rb] == list(range(FRAMES))
+    assert [{k: v for k, v in r.items() if not k.endswith("_ms")} for r in ra] == \
+        [{k: v for k, v in r.items() if not k.endswith("_ms")} for r in rb]
     assert (a / "map.ply").read_bytes() == (b / "map.ply").read_bytes()
     ma, mb = (json.loads((x / "metrics.json").read_text()) for x in (a, b))
     for key in ("ate_rmse_m", "psnr_db", "num_gaussians", "keyframes", "mapping_stats"):

@@ -41,8 +41,11 @@ def test_run_static_writes_everything(static_seq, tmp_path):
     from mope.slam.gaussians import GaussianMap
 
     out = tmp_path / "run"
-    res = run_slam(static_seq, out, apply_overrides(SlamConfig(), FAST), progress=False)
-    for name in ("config.json", "traj_est.txt", "map.ply", "metrics.json", "timing.json"):
+    seen = {}
+    res = run_slam(static_seq, out, apply_overrides(SlamConfig(), FAST), progress=False,
+                   on_frame=lambda i, r: seen.__setitem__(i, r))
+    for name in ("config.json", "traj_est.txt", "frames.csv", "map.ply", "metrics.json",
+                 "timing.json"):
         assert (out / name).is_file(), name
     m = json.loads((out / "metrics.json").read_text())
     t = json.loads((out / "timing.json").read_text())
@@ -70,6 +73,32 @@ def test_run_static_writes_everything(static_seq, tmp_path):
     imgs = {p.name.split("_")[0] for p in (out / "images").iterdir()}
     assert {"posterior", "uncertainty", "render", "trajectory.png"} <= imgs
     assert res["metrics"]["ate_rmse_m"] == m["ate_rmse_m"]
+    _check_frame_log(out, seen, ts, m, t)
+
+
+def _check_frame_log(out: Path, seen: dict, ts, m: dict, t: dict) -> None:
+    """frames.csv: one row per frame, as the run's FrameResults say, and its columns agree with
+    the trajectory, metrics.json and timing.json."""
+    from mope.slam.outputs import FRAME_LOG_COLUMNS, read_frame_log
+
+    rows = read_frame_log(out / "frames.csv")
+    assert tuple(rows[0]) == FRAME_LOG_COLUMNS
+    assert [int(r["frame"]) for r in rows] == sorted(seen) == list(range(len(ts)))
+    assert np.allclose([float(r["timestamp"]) for r in rows], ts, atol=1e-6)
+    assert rows[0]["state"] == "first" and {r["state"] for r in rows[1:]} <= {"ok", "suspect"}
+    assert sum(int(r["keyframe"]) for r in rows) == m["keyframes"] and rows[0]["keyframe"] == "1"
+    for r in rows[1:]:
+        res = seen[int(r["frame"])]
+        assert float(r["residual"]) == pytest.approx(res.info["residual"], rel=1e-5)
+        assert int(r["iterations"]) == res.info["iterations"] > 0
+        a, b = res.info["exposure"]
+        assert (float(r["exposure_a"]), float(r["exposure_b"])) == pytest.approx((a, b), abs=1e-5)
+        assert 0 <= float(r["jump_cm"]) < 5 and int(r["gaussians"]) > 0
+        assert r["depth_s"] == "" and r["keyframe_reason"] == res.info["keyframe_reason"]
+    # timing.json's ms per frame is the mean of the rows' (6 significant digits each)
+    for stage in ("tracking", "mapping", "total"):
+        mean = np.mean([float(r[f"{stage}_ms"]) for r in rows])
+        assert mean == pytest.approx(t["ms_per_frame"][stage], rel=1e-4)
 
 
 def test_run_dynamic_both_methods_ghost_metrics(dynamic_seq, tmp_path):

@@ -16,7 +16,8 @@ from typing import Callable
 import numpy as np
 
 from mope.slam.config import SlamConfig, config_record
-from mope.slam.outputs import (MONOCULAR_MESSAGE, TrajectoryWriter, compute_metrics,
+from mope.slam.outputs import (MONOCULAR_MESSAGE, FrameLogWriter, TrajectoryWriter,
+                               compute_metrics,
                                timing_summary, write_json, write_overlays)
 from mope.slam.result import RunResult
 
@@ -93,7 +94,7 @@ def run_slam(data: Path, out: Path, cfg: SlamConfig, progress: bool = True,
     ``on_frame(position, FrameResult)`` is called after each frame (tests use it to interrupt).
     ``intrinsics`` / ``fps``: see :func:`open_for_slam` (``mope run --intrinsics`` / ``--fps``).
     Returns ``{"metrics": ..., "timing": ..., "out": out}``. A run that fails midway keeps
-    ``traj_est.txt`` (flushed per frame) and writes ``timing.json`` / partial ``metrics.json``.
+    ``traj_est.txt`` and ``frames.csv`` (flushed per frame) and writes ``timing.json`` / partial ``metrics.json``.
     SIGINT / SIGTERM (main thread only) stop the run after the current frame: the partial
     outputs are written and RunInterrupted (a KeyboardInterrupt) is raised.
     Every ``cfg.checkpoint_every`` keyframes, and when stopped by a signal, a checkpoint goes
@@ -163,6 +164,7 @@ def run_slam(data: Path, out: Path, cfg: SlamConfig, progress: bool = True,
     saver = checkpoint.Checkpointer(out, cfg.checkpoint_every,
                                     ckpt["keyframe_chunks"] if ckpt is not None else None)
     writer = TrajectoryWriter(out / "traj_est.txt", traj)
+    frame_log = FrameLogWriter(out / "frames.csv", _frame_log_start(out, start, ckpt is not None))
     bar = None
     if progress:
         from tqdm import tqdm
@@ -197,6 +199,7 @@ def run_slam(data: Path, out: Path, cfg: SlamConfig, progress: bool = True,
                 res = system.process(frame,
                                      upcoming=[f for f in buf if not isinstance(f, Exception)])
                 writer.write(frame.timestamp, res.pose_c2w)
+                frame_log.write(i, frame.timestamp, res)
                 est[i], ts[i] = res.pose_c2w, frame.timestamp
                 if frame.pose_c2w is not None:
                     gt[i] = frame.pose_c2w
@@ -233,6 +236,7 @@ def run_slam(data: Path, out: Path, cfg: SlamConfig, progress: bool = True,
     finally:
         system.close()
         writer.close()
+        frame_log.close()
         if bar is not None:
             bar.close()
         wall = wall_before + time.perf_counter() - t_start
@@ -265,6 +269,17 @@ def run_slam(data: Path, out: Path, cfg: SlamConfig, progress: bool = True,
     if stop.signum is not None:
         raise RunInterrupted(stop.signum, len(est))
     return {"metrics": metrics, "timing": timing, "out": out}
+
+
+def _frame_log_start(out: Path, start: int, resumed: bool) -> str | None:
+    """The text a resumed run's frames.csv continues from: its rows before ``start`` (the
+    frames after the checkpoint run again); None (a new file) for a new run or a missing log."""
+    from mope.slam.outputs import frame_log_before
+
+    path = out / "frames.csv"
+    if not resumed or not path.is_file():
+        return None
+    return frame_log_before(path.read_text(), start)
 
 
 def finished_run(data: Path, out: Path, cfg: SlamConfig) -> dict | None:

@@ -1,7 +1,8 @@
 """Everything ``mope run --out DIR`` writes (docs/ARCHITECTURE.md "Outputs of mope run"):
 
 run.json (``mope.slam.runfolder``), config.json, traj_est.txt (TUM, every frame, flushed as it
-goes), map.ply (3DGS layout), metrics.json, timing.json, images/ (posterior / uncertainty
+goes), frames.csv (each frame's tracking state, residual, keyframe decision and stage times, flushed
+as it goes), map.ply (3DGS layout), metrics.json, timing.json, images/ (posterior / uncertainty
 overlays, input | map render (its 8-bit panels under images/panels/), trajectory).
 
 Ghost metric decision: the final map is rendered at the ESTIMATED poses of the evaluated frames
@@ -12,6 +13,8 @@ are computed from the ground-truth background depth with the ground-truth poses 
 
 from __future__ import annotations
 
+import csv
+import io
 import json
 import math
 import os
@@ -44,6 +47,89 @@ class TrajectoryWriter:
     def close(self) -> None:
         if not self._f.closed:
             self._f.close()
+
+
+#: frames.csv's columns, one row per processed frame: its position in the sequence and
+#: timestamp; how its pose was obtained (``TrackingState`` value: first, ok, suspect, lost, no
+#: depth) and why; the tracker's final residual, valid pixel fraction, iterations, exposure
+#: (a, b) and the distance of its pose from the prediction; the keyframe decision; the map's
+#: overlap with the frame and its size; monocular runs' depth alignment (1 / D = s pred + t and
+#: the fraction of aligned pixels set invalid); the stage times in ms.
+FRAME_LOG_COLUMNS = (
+    "frame", "timestamp", "state", "reason", "residual", "valid_fraction", "iterations",
+    "exposure_a", "exposure_b", "jump_cm", "jump_deg", "keyframe", "keyframe_reason", "overlap",
+    "gaussians", "depth_s", "depth_t", "depth_masked", "depth_ms", "uncertainty_ms",
+    "filter_ms", "tracking_ms", "mapping_ms", "total_ms")
+
+
+class FrameLogWriter:
+    """frames.csv (``FRAME_LOG_COLUMNS``) written row by row and flushed, like the trajectory:
+    the first place to look when a run's pose goes wrong at some frame. ``start``: the file's
+    text to continue from (a resumed run), instead of the header."""
+
+    def __init__(self, path: Path, start: str | None = None) -> None:
+        self.path = Path(path)
+        self._f = open(self.path, "w", newline="")
+        self._csv = csv.writer(self._f)
+        if start is None:
+            self._csv.writerow(FRAME_LOG_COLUMNS)
+        else:
+            self._f.write(start)
+        self._f.flush()
+
+    def write(self, position: int, timestamp: float, res) -> None:
+        """One ``FrameResult`` ``res`` of the frame at ``position``."""
+        info, ms = res.info, res.timings
+        a, b = info.get("exposure", (None, None))
+        jump_t, jump_r = info.get("jump_t_m"), info.get("jump_r_deg")
+        depth = info.get("depth_alignment") or {}
+        row = {"frame": position, "timestamp": f"{float(timestamp):.6f}",
+               "state": info.get("state"), "reason": info.get("track_reason"),
+               "residual": info.get("residual"), "valid_fraction": info.get("valid_fraction"),
+               "iterations": info.get("iterations"), "exposure_a": a, "exposure_b": b,
+               "jump_cm": None if jump_t is None else 100.0 * jump_t, "jump_deg": jump_r,
+               "keyframe": int(res.is_keyframe), "keyframe_reason": info.get("keyframe_reason"),
+               "overlap": info.get("overlap"), "gaussians": info.get("num_gaussians"),
+               "depth_s": depth.get("s"), "depth_t": depth.get("t"),
+               "depth_masked": depth.get("masked")}
+        row.update({f"{k}_ms": ms.get(k) for k in
+                    ("depth", "uncertainty", "filter", "tracking", "mapping", "total")})
+        self._csv.writerow([_cell(row[k]) for k in FRAME_LOG_COLUMNS])
+        self._f.flush()
+
+    def close(self) -> None:
+        if not self._f.closed:
+            self._f.close()
+
+
+def _cell(v) -> str:
+    """A CSV cell: empty for None, floats to 6 significant digits."""
+    if v is None:
+        return ""
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    return str(v)
+
+
+def read_frame_log(path: Path) -> list[dict]:
+    """frames.csv as rows of strings by column name (empty cells as "")."""
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def frame_log_before(text: str, position: int) -> str:
+    """frames.csv's text with only the rows of frames before ``position`` (a resumed run
+    starts again there)."""
+    rows = list(csv.reader(io.StringIO(text)))
+    if not rows:
+        return text
+    out = io.StringIO(newline="")
+    w = csv.writer(out)
+    w.writerow(rows[0])
+    for r in rows[1:]:
+        if r and int(r[0]) < position:
+            w.writerow(r)
+    return out.getvalue()
 
 
 def _orthonormalise(T: np.ndarray) -> np.ndarray:

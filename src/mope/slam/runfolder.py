@@ -21,7 +21,8 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 #: every file a run writes at the top of its folder (run.json first, so it is listed first)
-RUN_FILES = ("run.json", "config.json", "traj_est.txt", "map.ply", "metrics.json", "timing.json")
+RUN_FILES = ("run.json", "config.json", "traj_est.txt", "frames.csv", "map.ply", "metrics.json",
+             "timing.json")
 IMAGES = "images"
 #: the files a run writes under images/ (mope.slam.outputs)
 IMAGE_NAMES = re.compile(r"(posterior|uncertainty|render)_\d+\.png|trajectory\.png")

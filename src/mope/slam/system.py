@@ -504,9 +504,14 @@ class System:
         for k in STAGES:
             self.totals[k] += self._ms[k]
         t = s.track
-        info = {"track_reason": t.reason, "residual": t.residual,
-                "valid_fraction": t.valid_fraction, "keyframe_reason": s.keyframe.text,
+        info = {"state": s.state.value, "track_reason": t.reason, "residual": t.residual,
+                "valid_fraction": t.valid_fraction, "iterations": t.iterations,
+                "exposure": t.exposure, "jump_t_m": t.info.get("jump_t"),
+                "jump_r_deg": t.info.get("jump_r_deg"), "keyframe_reason": s.keyframe.text,
                 "overlap": s.overlap, "num_gaussians": len(self.map), **s.map_info}
+        if self.depth_source is not None and self.depth_source.history and \
+                self.depth_source.history[-1]["frame"] == index:
+            info["depth_alignment"] = self.depth_source.history[-1]
         return FrameResult(index, s.pose.detach().cpu().numpy().astype(np.float64), s.p, s.beta,
                            s.state.lost, s.keyframe.is_keyframe, dict(self._ms), info)
 
