@@ -101,6 +101,28 @@ def _check_frame_log(out: Path, seen: dict, ts, m: dict, t: dict) -> None:
         assert mean == pytest.approx(t["ms_per_frame"][stage], rel=1e-4)
 
 
+def test_person_prior_coverage_is_logged_per_frame_and_counted(dynamic_seq, tmp_path):
+    """With the ground-truth masks as the person prior, frames.csv's person_fraction is each
+    mask's share of the frame and metrics.json counts the frames it marked someone on."""
+    import imageio.v3 as iio
+
+    from mope.slam.outputs import read_frame_log
+
+    masks = sorted((dynamic_seq / "mask").glob("*.png"))
+    share = [float((iio.imread(f) > 127).mean()) for f in masks]
+    assert 0 < sum(x > 0 for x in share) < len(share)  # someone in view on some frames only
+    cfg = apply_overrides(SlamConfig(), {**FAST, "semantic.kind": "folder",
+                                         "semantic.folder": str(dynamic_seq / "mask")})
+    m = run_slam(dynamic_seq, tmp_path / "run", cfg, progress=False)["metrics"]
+    rows = read_frame_log(tmp_path / "run" / "frames.csv")
+    assert [float(r["person_fraction"]) for r in rows] == pytest.approx(share, abs=1e-6)
+    assert m["person_prior_frames"] == {"ran": len(masks), "marked": sum(x > 0 for x in share)}
+    off = run_slam(dynamic_seq, tmp_path / "off", apply_overrides(SlamConfig(), FAST),
+                   progress=False)["metrics"]
+    assert "person_prior_frames" not in off and off["person_prior"] == "off"
+    assert {r["person_fraction"] for r in read_frame_log(tmp_path / "off" / "frames.csv")} == {""}
+
+
 def test_run_dynamic_both_methods_ghost_metrics(dynamic_seq, tmp_path):
     """stop_and_go has masks and clean backgrounds: ghost and background metrics are computed;
     the memoryless run is the WildGS-SLAM-like baseline (p_t = m_t, no gate)."""
@@ -644,3 +666,16 @@ def test_run_result_is_a_fixed_record_of_the_system(static_seq):
     assert result.frames == 3
     with pytest.raises(TypeError):
         result.stage_ms["total"] = 0.0  # read-only
+
+
+def test_a_person_prior_that_marked_no_one_is_noted():
+    from mope.slam.cli import _silent_prior_note
+
+    mp = apply_overrides(SlamConfig(), {"semantic.kind": "mediapipe"})
+    note = _silent_prior_note({"person_prior_frames": {"ran": 40, "marked": 0}}, mp)
+    assert "ran on 40 frames and marked no one" in note and "person_check frame" in note
+    assert _silent_prior_note({"person_prior_frames": {"ran": 40, "marked": 1}}, mp) is None
+    assert _silent_prior_note({"person_prior": "off"}, mp) is None
+    folder = apply_overrides(SlamConfig(), {"semantic.kind": "folder", "semantic.folder": "m"})
+    note = _silent_prior_note({"person_prior_frames": {"ran": 3, "marked": 0}}, folder)
+    assert "(folder) ran on 3 frames" in note and "person_check" not in note

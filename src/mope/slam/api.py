@@ -259,6 +259,8 @@ def run_slam(data: Path, out: Path, cfg: SlamConfig, progress: bool = True,
         metrics["intrinsics"] = {"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy,
                                  "width": k.width, "height": k.height}
         metrics["person_prior"] = result.person_prior
+        if result.person_prior_frames is not None:
+            metrics["person_prior_frames"] = dict(result.person_prior_frames)
         if prior_off is not None:
             metrics["person_prior_off"] = prior_off
         write_json(out / "metrics.json", metrics)

@@ -269,6 +269,9 @@ def run_main(argv: list[str] | None = None) -> int:
     m, t = res["metrics"], res["timing"]
     print(_summary(args.slam.preset, m, t))
     print(f"outputs in {args.out} (images in {Path(args.out) / 'images'})")
+    quiet = _silent_prior_note(m, args.slam)
+    if quiet:
+        print(quiet, file=sys.stderr)
     lost, frames = t.get("lost_frames", 0), t.get("frames", 0)
     if frames and lost * 2 > frames:
         print(f"mope run: error: tracking lost {lost} of {frames} frames (more than half): the "
@@ -276,6 +279,21 @@ def run_main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return EXIT_TRACKING_LOST
     return 0
+
+
+def _silent_prior_note(m: dict, cfg) -> str | None:
+    """A note when the person prior ran but marked no one on any frame: with people in view
+    that means it did not see them, and the posterior had the uncertainty model alone."""
+    pf = m.get("person_prior_frames")
+    if not pf or pf.get("ran", 0) == 0 or pf.get("marked", 0) > 0:
+        return None
+    sem = cfg.semantic
+    why = (" (its pose check, semantic.person_check " f"{sem.person_check}, found no person; "
+           "--semantic.person-check off uses the segmentation alone)"
+           if sem.kind == "mediapipe" and sem.person_check != "off" else "")
+    return (f"mope run: note: the person prior ({sem.kind}) ran on {pf['ran']} frames and marked "
+            f"no one on any{why}; if people are in view, they were found by the uncertainty "
+            f"model alone")
 
 
 def _fmt(x, scale: float = 1.0, nd: int = 2) -> str:

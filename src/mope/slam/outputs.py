@@ -53,12 +53,13 @@ class TrajectoryWriter:
 #: timestamp; how its pose was obtained (``TrackingState`` value: first, ok, suspect, lost, no
 #: depth) and why; the tracker's final residual, valid pixel fraction, iterations, exposure
 #: (a, b) and the distance of its pose from the prediction; the keyframe decision; the map's
-#: overlap with the frame and its size; monocular runs' depth alignment (1 / D = s pred + t and
+#: overlap with the frame and its size; the share of the frame the person prior's mask covers
+#: (empty where it did not run); monocular runs' depth alignment (1 / D = s pred + t and
 #: the fraction of aligned pixels set invalid); the stage times in ms.
 FRAME_LOG_COLUMNS = (
     "frame", "timestamp", "state", "reason", "residual", "valid_fraction", "iterations",
     "exposure_a", "exposure_b", "jump_cm", "jump_deg", "keyframe", "keyframe_reason", "overlap",
-    "gaussians", "depth_s", "depth_t", "depth_masked", "depth_ms", "uncertainty_ms",
+    "gaussians", "person_fraction", "depth_s", "depth_t", "depth_masked", "depth_ms", "uncertainty_ms",
     "filter_ms", "tracking_ms", "mapping_ms", "total_ms")
 
 
@@ -90,6 +91,7 @@ class FrameLogWriter:
                "jump_cm": None if jump_t is None else 100.0 * jump_t, "jump_deg": jump_r,
                "keyframe": int(res.is_keyframe), "keyframe_reason": info.get("keyframe_reason"),
                "overlap": info.get("overlap"), "gaussians": info.get("num_gaussians"),
+               "person_fraction": info.get("person_fraction"),
                "depth_s": depth.get("s"), "depth_t": depth.get("t"),
                "depth_masked": depth.get("masked")}
         row.update({f"{k}_ms": ms.get(k) for k in

@@ -62,6 +62,8 @@ class RunResult:
     depth_alignment: Mapping | None = None
     """The depth source's summary (a depth network or prior), None without one."""
     person_prior: str = "off"
+    person_prior_frames: Mapping[str, int] | None = None
+    """Frames the person prior ran on (``ran``) and marked someone on (``marked``)."""
     finish_ms: float | None = None
     """Time of the final refinement; None when the run did not reach it."""
     wall_s: float = 0.0
@@ -99,6 +101,8 @@ class RunResult:
             device=system.device,
             depth_alignment=ds.summary() if ds is not None else None,
             person_prior=system.cfg.semantic.kind if system.semantic is not None else "off",
+            person_prior_frames=MappingProxyType(dict(system.prior_frames))
+            if system.semantic is not None else None,
             finish_ms=finish_ms,
             wall_s=wall_s,
         )

@@ -208,6 +208,8 @@ class _FrameState:
     d_sem: Tensor | None = None
     m_sem: Tensor | None = None
     """(H,W) bool person mask, or None (prior off or not run on this frame)."""
+    person_fraction: float | None = None
+    """The share of the frame the person prior's mask covers (before the motion gate), or None."""
     m: Tensor | None = None
     w: Tensor | None = None
     weight: Tensor | None = None
@@ -263,6 +265,9 @@ class System:
                              self.backend, cfg.seed, tracking)
         self.frames = 0
         self.lost_frames = 0
+        # frames the person prior ran on / marked someone on (before the motion gate): a prior
+        # that never marks anyone (e.g. its pose check finds no one) is then visible in metrics
+        self.prior_frames = {"ran": 0, "marked": 0}
         self.deferred_in_a_row = 0  # suspect frames in a row not made keyframes (defer_suspect)
         self.totals = {k: 0.0 for k in STAGES}
         self.cpu_ms = 0.0  # process CPU time (all threads) spent inside process(), summed
@@ -411,6 +416,10 @@ class System:
         s.feats = self.extractor(s.rgb)
         s.beta = self.uncertainty.predict(s.feats, self.cam.input.hw)
         s.d_sem, s.m_sem = self._semantic(frame)
+        s.person_fraction = None if s.m_sem is None else float(s.m_sem.float().mean())
+        if s.person_fraction is not None:
+            self.prior_frames["ran"] += 1
+            self.prior_frames["marked"] += int(s.person_fraction > 0)
         if s.d_sem is not None and self.cfg.permanence.semantic_needs_motion:
             moved = self.posterior.motion_history(s.depth, s.pose_pred)  # a poster never moved
             s.d_sem, s.m_sem = s.d_sem * moved, s.m_sem & moved
@@ -508,7 +517,8 @@ class System:
                 "valid_fraction": t.valid_fraction, "iterations": t.iterations,
                 "exposure": t.exposure, "jump_t_m": t.info.get("jump_t"),
                 "jump_r_deg": t.info.get("jump_r_deg"), "keyframe_reason": s.keyframe.text,
-                "overlap": s.overlap, "num_gaussians": len(self.map), **s.map_info}
+                "overlap": s.overlap, "num_gaussians": len(self.map),
+                "person_fraction": s.person_fraction, **s.map_info}
         if self.depth_source is not None and self.depth_source.history and \
                 self.depth_source.history[-1]["frame"] == index:
             info["depth_alignment"] = self.depth_source.history[-1]
@@ -635,6 +645,7 @@ class System:
                                           rng_state)
 
         return {"frames": self.frames, "lost_frames": self.lost_frames,
+                "prior_frames": dict(self.prior_frames),
                 "deferred_in_a_row": self.deferred_in_a_row, "totals": dict(self.totals),
                 "cpu_ms": self.cpu_ms, "map": map_state(self.map),
                 "mapper": mapper_state(self.mapper), "posterior": self.posterior.state_dict(),
@@ -652,6 +663,7 @@ class System:
 
         dev = self.device
         self.frames, self.lost_frames = int(d["frames"]), int(d["lost_frames"])
+        self.prior_frames = {k: int(v) for k, v in d.get("prior_frames", self.prior_frames).items()}
         self.deferred_in_a_row = int(d["deferred_in_a_row"])
         self.totals = {k: float(d["totals"].get(k, 0.0)) for k in STAGES}
         self.cpu_ms = float(d["cpu_ms"])
