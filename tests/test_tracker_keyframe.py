@@ -120,3 +120,39 @@ def test_the_tracker_builds_a_keyframes_maps_once_and_drops_them_with_the_keyfra
     built.clear()
     track(tr, [7, 9])              # keyframe 3 left, 9 came: only 9 is built
     assert built == [9] and sorted(tr._kf_maps) == [7, 9]
+
+
+def _far(jumps: list[float], **cfg) -> tuple[bool, float, str]:
+    """Track the plane frame from a prediction 2-3 cm away after committing results whose
+    distances from their predictions were ``jumps`` (m); the flag, the distance, the reason."""
+    from dataclasses import replace
+
+    from mope.slam.tracker import TrackResult
+
+    cur = se3_exp(torch.tensor([0.02, -0.01, 0.015, 0.01, -0.02, 0.005], dtype=torch.float64))
+    pred = se3_exp(torch.tensor([0.035, -0.02, 0.02, 0.012, -0.017, 0.004], dtype=torch.float64))
+    g, d = _view(cur)
+    rg, rd = _view(pred)
+    tracker = Tracker(TrackingConfig(keyframe_weight=0.0, **cfg))
+    done = TrackResult(torch.eye(4, dtype=torch.float64), False, "", 1.0, 1.0, (1.0, 0.0), 5)
+    for j in jumps:
+        tracker.commit(replace(done, info={"jump_t": j}))
+    rgb, r_rgb = (x[..., None].expand(H, W, 3) for x in (g, rg))
+    res = tracker.track(rgb, d, torch.ones(H, W), r_rgb, rd, torch.ones(H, W), K.float(), pred)
+    assert not res.lost and 1000 * float((res.pose_c2w[:3, 3] - cur[:3, 3]).norm()) < 1.0
+    return res.far_from_prediction, res.info["jump_t"], res.reason
+
+
+def test_a_pose_far_beyond_the_recent_distances_from_the_prediction_is_flagged():
+    """``tracking.max_jump_ratio``: a pose this many times further from its prediction than the
+    median of the last committed frames is flagged for a second alignment; not with fewer than
+    five frames behind it, not when the recent frames moved as far, not when off."""
+    far, jump, reason = _far([0.004] * 5)
+    assert 0.015 < jump < 0.025  # the prediction is ~2 cm off the truth
+    assert far and "from the prediction > 2.5 x median 0.40 cm" in reason
+    assert not _far([0.004] * 4)[0]                 # too little history
+    assert not _far([jump / 2.4] * 5)[0]            # within 2.5 x the median
+    assert _far([jump / 2.6] * 5)[0]
+    assert not _far([0.004] * 5, max_jump_ratio=0.0)[0]
+    # the median, not the mean: one large distance among small ones does not hide a jump
+    assert _far([0.004, 0.004, 0.2, 0.004, 0.004])[0]

@@ -117,6 +117,8 @@ class TrackingConfig:
     """Divergence: tracked rotation further than this (deg) from the prediction."""
     max_residual_ratio: float = 4.0
     """Suspect frame: residual above this x the running median (realigned from the last pose)."""
+    max_jump_ratio: float = 2.5
+    """Retry from the last pose when this x further from the prediction than the median (0: off)."""
     residual_history: int = 20
     """How many past frames the running median residual uses (every tracked frame enters it)."""
     max_lost_frames: int = 5
@@ -144,7 +146,7 @@ class TrackingConfig:
             "exposure_prior": num(0), "min_valid_fraction": num(0, 1),
             "max_translation_jump": num(0, lo_open=True),
             "max_rotation_jump_deg": num(0, 180, lo_open=True),
-            "max_residual_ratio": num(1, lo_open=True),
+            "max_residual_ratio": num(1, lo_open=True), "max_jump_ratio": num(0),
             "residual_history": count(1, 10000), "max_lost_frames": count(0, 10000),
             "convergence_eps": num(0, lo_open=True), "depth_max": num(0, lo_open=True)})
 

@@ -52,7 +52,8 @@ class TrajectoryWriter:
 #: frames.csv's columns, one row per processed frame: its position in the sequence and
 #: timestamp; how its pose was obtained (``TrackingState`` value: first, ok, suspect, lost, no
 #: depth) and why; the tracker's final residual, valid pixel fraction, iterations, exposure
-#: (a, b) and the distance of its pose from the prediction; the keyframe decision; the map's
+#: (a, b) and the distance of its pose from the one it was aligned from (the prediction, or the
+#: last pose when retried); the keyframe decision; the map's
 #: overlap with the frame and its size; the share of the frame the person prior's mask covers
 #: (empty where it did not run); monocular runs' depth alignment (1 / D = s pred + t and
 #: the fraction of aligned pixels set invalid); the stage times in ms.

@@ -435,7 +435,7 @@ class System:
 
     def _track(self, s: _FrameState) -> None:
         """The pose: aligned to the render at the prediction (retried from the last pose when
-        the residual is high), or the prediction for the first frame and a frame without
+        the residual is high or the pose far from the prediction), or the prediction for the first frame and a frame without
         depth."""
         if not bool(((s.depth > 0) & (s.depth <= self.cfg.tracking.depth_max)).any()):
             # nothing to track or map with (no depth within the working range): a lost
@@ -452,7 +452,8 @@ class System:
             weight_t = _resize(s.weight, c.hw)
             track = self.tracker.track(s.rgb_t, s.depth_t, weight_t, r.color, r.depth, r.alpha,
                                        c.K, s.pose_pred, self._keyframe_references(s.pose_pred))
-            if track.high_residual and self.motion.last is not None:
+            if (track.high_residual or track.far_from_prediction) and \
+                    self.motion.last is not None:
                 track = self._retry_from_last_pose(s.rgb_t, s.depth_t, weight_t, track)
             self.tracker.commit(track)
             s.track = track

@@ -65,6 +65,9 @@ class TrackResult:
     high_residual: bool = False
     """The residual is far above the running median (``max_residual_ratio``): the caller may try
     a second alignment from another starting pose (``System`` retries from the last pose)."""
+    far_from_prediction: bool = False
+    """The pose is far further from its prediction than recent frames' were (``max_jump_ratio``):
+    the alignment may have settled in the wrong basin, so the caller may try again as well."""
 
 
 def to_gray(rgb: Tensor) -> Tensor:
@@ -503,6 +506,7 @@ class Tracker:
         self.cfg = cfg
         self.history: list[float] = []
         self.consecutive_lost = 0
+        self.jumps: list[float] = []  # committed poses' distances (m) from their predictions
         self._kf_maps: dict[int, list[Tensor]] = {}  # keyframe key -> its maps (last call's)
 
     def track(self, rgb: Tensor, depth: Tensor, weight: Tensor, render_rgb: Tensor,
@@ -539,13 +543,22 @@ class Tracker:
             reason = f"pose jump {jump_t * 100:.1f} cm / {jump_r:.1f} deg vs prediction"
         lost = bool(reason)
         high = (not lost and med is not None and info["chi2"] > cfg.max_residual_ratio * med)
+        # the residual alone misses an alignment that settled in a wrong basin near the
+        # prediction (measured: a monocular frame 1.6 cm off where frames moved 0.3-0.8 cm, its
+        # residual 1.2x the median); the distance from the prediction shows it
+        jump_med = float(torch.tensor(self.jumps).median()) if len(self.jumps) >= 5 else None
+        far = (not lost and cfg.max_jump_ratio > 0 and jump_med is not None
+               and jump_t > cfg.max_jump_ratio * jump_med)
         if high:
             reason = f"high residual {info['chi2']:.3g} > {cfg.max_residual_ratio} x median {med:.3g}"
+        elif far:
+            reason = (f"{jump_t * 100:.2f} cm from the prediction > {cfg.max_jump_ratio} x median "
+                      f"{jump_med * 100:.2f} cm")
         elif not lost and recovering:
             reason = f"recovered after {self.consecutive_lost} lost frames"
         return TrackResult(pose_pred_c2w.to(torch.float64).clone() if lost else pose, lost, reason,
                            info["chi2"], frac, (float(ab[0]), float(ab[1])), info["iterations"],
-                           {"jump_t": jump_t, "jump_r_deg": jump_r}, high)
+                           {"jump_t": jump_t, "jump_r_deg": jump_r}, high, far)
 
     def _with_maps(self, keyframes: Sequence[KeyframeReference], K: Tensor,
                    depth: Tensor) -> list[KeyframeReference]:
@@ -577,11 +590,17 @@ class Tracker:
         self.consecutive_lost = 0
         self.history.append(result.residual)
         self.history = self.history[-self.cfg.residual_history:]
+        if "jump_t" in result.info:
+            self.jumps.append(float(result.info["jump_t"]))
+            self.jumps = self.jumps[-self.cfg.residual_history:]
 
     def state_dict(self) -> dict:
-        """The running statistics (residual history, lost frames in a row), for a checkpoint."""
-        return {"history": list(self.history), "consecutive_lost": self.consecutive_lost}
+        """The running statistics (residual history, distances from the prediction, lost frames
+        in a row), for a checkpoint."""
+        return {"history": list(self.history), "jumps": list(self.jumps),
+                "consecutive_lost": self.consecutive_lost}
 
     def load_state_dict(self, d: dict) -> None:
         self.history = [float(x) for x in d["history"]]
+        self.jumps = [float(x) for x in d.get("jumps", [])]
         self.consecutive_lost = int(d["consecutive_lost"])
