@@ -136,6 +136,16 @@ def test_monocular_runs_track_with_the_mono_keyframe_weight():
     assert tracking_settings(keep).depth_weight == 0.0   # the other mono field still applies
 
 
+def test_monocular_runs_retry_far_poses_and_sensor_runs_do_not():
+    rgbd = preset_config("mope")
+    assert tracking_settings(rgbd).max_jump_ratio == 0.0   # off with sensor depth
+    mono = apply_overrides(rgbd, {"depth_prior_kind": "relative"})
+    assert tracking_settings(mono).max_jump_ratio == mono.mono.tracking_max_jump_ratio == 2.5
+    keep = apply_overrides(mono, {"mono.tracking_max_jump_ratio": None,
+                                  "tracking.max_jump_ratio": 3.0})
+    assert tracking_settings(keep).max_jump_ratio == 3.0
+
+
 def test_monocular_runs_insert_with_the_mono_behind_tolerance():
     rgbd = preset_config("mope", {"mapping.insert_behind_rel": 0.04})
     assert mapping_settings(rgbd).insert_behind_rel == 0.04

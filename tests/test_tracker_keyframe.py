@@ -133,7 +133,7 @@ def _far(jumps: list[float], **cfg) -> tuple[bool, float, str]:
     pred = se3_exp(torch.tensor([0.035, -0.02, 0.02, 0.012, -0.017, 0.004], dtype=torch.float64))
     g, d = _view(cur)
     rg, rd = _view(pred)
-    tracker = Tracker(TrackingConfig(keyframe_weight=0.0, **cfg))
+    tracker = Tracker(TrackingConfig(keyframe_weight=0.0, **{"max_jump_ratio": 2.5, **cfg}))
     done = TrackResult(torch.eye(4, dtype=torch.float64), False, "", 1.0, 1.0, (1.0, 0.0), 5)
     for j in jumps:
         tracker.commit(replace(done, info={"jump_t": j}))
@@ -153,6 +153,6 @@ def test_a_pose_far_beyond_the_recent_distances_from_the_prediction_is_flagged()
     assert not _far([0.004] * 4)[0]                 # too little history
     assert not _far([jump / 2.4] * 5)[0]            # within 2.5 x the median
     assert _far([jump / 2.6] * 5)[0]
-    assert not _far([0.004] * 5, max_jump_ratio=0.0)[0]
+    assert not _far([0.004] * 5, max_jump_ratio=0.0)[0]    # the default with sensor depth
     # the median, not the mean: one large distance among small ones does not hide a jump
     assert _far([0.004, 0.004, 0.2, 0.004, 0.004])[0]

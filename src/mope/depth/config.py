@@ -47,6 +47,8 @@ class MonoDepthConfig:
     """Monocular runs: the tracker's depth-term weight lambda_D (None: tracking.depth_weight)."""
     tracking_keyframe_weight: float | None = 0.0
     """Monocular runs: the tracker's keyframe-term weight (None: tracking.keyframe_weight)."""
+    tracking_max_jump_ratio: float | None = 2.5
+    """Monocular runs: the tracker's retry ratio (None: tracking.max_jump_ratio)."""
     metric_refine_scale: bool = False
     """Metric models: fit a per-frame scale (no shift) to the map; off: the output as is."""
     insert_behind_rel: float | None = 0.15
@@ -78,4 +80,5 @@ class MonoDepthConfig:
             "disagree_rel": num(0), "max_depth": num(0, lo_open=True),
             "tracking_depth_weight": num(0, none=True), "metric_refine_scale": FLAG,
             "tracking_keyframe_weight": num(0, none=True),
+            "tracking_max_jump_ratio": num(0, none=True),
             "insert_behind_rel": num(0, none=True), "color_depth_mix": num(0, 1, none=True)})

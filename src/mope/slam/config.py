@@ -117,7 +117,7 @@ class TrackingConfig:
     """Divergence: tracked rotation further than this (deg) from the prediction."""
     max_residual_ratio: float = 4.0
     """Suspect frame: residual above this x the running median (realigned from the last pose)."""
-    max_jump_ratio: float = 2.5
+    max_jump_ratio: float = 0.0
     """Retry from the last pose when this x further from the prediction than the median (0: off)."""
     residual_history: int = 20
     """How many past frames the running median residual uses (every tracked frame enters it)."""
@@ -441,11 +441,13 @@ _ABSENT = _Absent()
 
 def tracking_settings(cfg: SlamConfig) -> TrackingConfig:
     """The tracker's settings of a run: ``cfg.tracking``, except that on monocular depth
-    (``is_monocular``) the depth-term and keyframe-term weights are ``mono.tracking_depth_weight``
-    and ``mono.tracking_keyframe_weight``, each unless it is None. The config keeps every field
-    as given (and its config.json)."""
+    (``is_monocular``) the depth-term and keyframe-term weights and the retry ratio are
+    ``mono.tracking_depth_weight``, ``mono.tracking_keyframe_weight`` and
+    ``mono.tracking_max_jump_ratio``, each unless it is None. The config keeps every field as
+    given (and its config.json)."""
     return _with_mono(cfg, cfg.tracking, {"tracking_depth_weight": "depth_weight",
-                                          "tracking_keyframe_weight": "keyframe_weight"})
+                                          "tracking_keyframe_weight": "keyframe_weight",
+                                          "tracking_max_jump_ratio": "max_jump_ratio"})
 
 
 def mapping_settings(cfg: SlamConfig) -> MappingConfig:
