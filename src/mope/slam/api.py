@@ -17,8 +17,7 @@ import numpy as np
 
 from mope.slam.config import SlamConfig, config_record
 from mope.slam.outputs import (MONOCULAR_MESSAGE, FrameLogWriter, TrajectoryWriter,
-                               compute_metrics,
-                               timing_summary, write_json, write_overlays)
+                               compute_metrics, timing_summary, write_json, write_overlays)
 from mope.slam.result import RunResult
 
 
@@ -94,7 +93,8 @@ def run_slam(data: Path, out: Path, cfg: SlamConfig, progress: bool = True,
     ``on_frame(position, FrameResult)`` is called after each frame (tests use it to interrupt).
     ``intrinsics`` / ``fps``: see :func:`open_for_slam` (``mope run --intrinsics`` / ``--fps``).
     Returns ``{"metrics": ..., "timing": ..., "out": out}``. A run that fails midway keeps
-    ``traj_est.txt`` and ``frames.csv`` (flushed per frame) and writes ``timing.json`` / partial ``metrics.json``.
+    ``traj_est.txt`` and ``frames.csv`` (flushed per frame) and writes ``timing.json`` /
+    partial ``metrics.json``.
     SIGINT / SIGTERM (main thread only) stop the run after the current frame: the partial
     outputs are written and RunInterrupted (a KeyboardInterrupt) is raised.
     Every ``cfg.checkpoint_every`` keyframes, and when stopped by a signal, a checkpoint goes

@@ -288,8 +288,8 @@ def _silent_prior_note(m: dict, cfg) -> str | None:
     if not pf or pf.get("ran", 0) == 0 or pf.get("marked", 0) > 0:
         return None
     sem = cfg.semantic
-    why = (" (its pose check, semantic.person_check " f"{sem.person_check}, found no person; "
-           "--semantic.person-check off uses the segmentation alone)"
+    why = (f" (its pose check, semantic.person_check {sem.person_check}, found no person; "
+           f"--semantic.person-check off uses the segmentation alone)"
            if sem.kind == "mediapipe" and sem.person_check != "off" else "")
     return (f"mope run: note: the person prior ({sem.kind}) ran on {pf['ran']} frames and marked "
             f"no one on any{why}; if people are in view, they were found by the uncertainty "

@@ -53,15 +53,15 @@ class TrajectoryWriter:
 #: timestamp; how its pose was obtained (``TrackingState`` value: first, ok, suspect, lost, no
 #: depth) and why; the tracker's final residual, valid pixel fraction, iterations, exposure
 #: (a, b) and the distance of its pose from the one it was aligned from (the prediction, or the
-#: last pose when retried); the keyframe decision; the map's
-#: overlap with the frame and its size; the share of the frame the person prior's mask covers
-#: (empty where it did not run); monocular runs' depth alignment (1 / D = s pred + t and
-#: the fraction of aligned pixels set invalid); the stage times in ms.
+#: last pose when retried); the keyframe decision; the map's overlap with the frame and its
+#: size; the share of the frame the person prior's mask covers (empty where it did not run);
+#: monocular runs' depth alignment (1 / D = s pred + t and the fraction of aligned pixels set
+#: invalid); the stage times in ms.
 FRAME_LOG_COLUMNS = (
     "frame", "timestamp", "state", "reason", "residual", "valid_fraction", "iterations",
     "exposure_a", "exposure_b", "jump_cm", "jump_deg", "keyframe", "keyframe_reason", "overlap",
-    "gaussians", "person_fraction", "depth_s", "depth_t", "depth_masked", "depth_ms", "uncertainty_ms",
-    "filter_ms", "tracking_ms", "mapping_ms", "total_ms")
+    "gaussians", "person_fraction", "depth_s", "depth_t", "depth_masked", "depth_ms",
+    "uncertainty_ms", "filter_ms", "tracking_ms", "mapping_ms", "total_ms")
 
 
 class FrameLogWriter:

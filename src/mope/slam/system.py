@@ -435,8 +435,8 @@ class System:
 
     def _track(self, s: _FrameState) -> None:
         """The pose: aligned to the render at the prediction (retried from the last pose when
-        the residual is high or the pose far from the prediction), or the prediction for the first frame and a frame without
-        depth."""
+        the residual is high or the pose far from the prediction), or the prediction for the
+        first frame and a frame without depth."""
         if not bool(((s.depth > 0) & (s.depth <= self.cfg.tracking.depth_max)).any()):
             # nothing to track or map with (no depth within the working range): a lost
             # frame, also as the first one (the map starts at the next frame with depth)
