@@ -543,12 +543,11 @@ class Tracker:
             reason = f"pose jump {jump_t * 100:.1f} cm / {jump_r:.1f} deg vs prediction"
         lost = bool(reason)
         high = (not lost and med is not None and info["chi2"] > cfg.max_residual_ratio * med)
-        # the residual alone misses an alignment that settled in a wrong basin near the
-        # prediction (measured: a monocular frame 1.6 cm off where frames moved 0.3-0.8 cm, its
-        # residual 1.2x the median); the distance from the prediction shows it
-        jump_med = float(torch.tensor(self.jumps).median()) if len(self.jumps) >= 5 else None
-        far = (not lost and cfg.max_jump_ratio > 0 and jump_med is not None
-               and jump_t > cfg.max_jump_ratio * jump_med)
+        # an alignment that settled in a wrong basin near the prediction can keep a normal
+        # residual; its distance from the prediction shows it (docs/decisions.md)
+        jump_med = float(torch.tensor(self.jumps).median()) \
+            if cfg.max_jump_ratio > 0 and len(self.jumps) >= 5 else None
+        far = not lost and jump_med is not None and jump_t > cfg.max_jump_ratio * jump_med
         if high:
             reason = f"high residual {info['chi2']:.3g} > {cfg.max_residual_ratio} x median {med:.3g}"
         elif far:
