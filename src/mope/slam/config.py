@@ -95,7 +95,7 @@ class TrackingConfig:
     """Weight of the residuals against recent keyframes' own images and depth (0: map only)."""
     keyframe_levels: int = 1
     """The keyframe residuals enter this many of the finest pyramid levels."""
-    keyframe_count: int = 2
+    keyframe_count: int = 3
     """How many of the most recent keyframes are references, each with its own residuals."""
     robust_kernel: Literal["cauchy", "huber"] = "cauchy"
     """IRLS weight of a normalised residual r: "cauchy" 1 / (1 + (r/k)^2), "huber" min(1, k/|r|)."""
