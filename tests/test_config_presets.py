@@ -165,10 +165,26 @@ def test_monocular_runs_map_with_the_mono_colour_share():
     assert mapping_settings(mono).color_depth_mix == mono.mono.color_depth_mix == 0.8
     assert mono.mapping.color_depth_mix == 0.6  # the config keeps what was given
     assert mapping_settings(mono).insert_behind_rel == mono.mono.insert_behind_rel
-    keep = apply_overrides(mono, {"mono.color_depth_mix": None, "mono.insert_behind_rel": None})
+    keep = apply_overrides(mono, {"mono.color_depth_mix": None, "mono.insert_behind_rel": None,
+                                  "mono.window_align": None})
     assert mapping_settings(keep) == keep.mapping
     with pytest.raises(ConfigError, match="color_depth_mix"):
         apply_overrides(mono, {"mono.color_depth_mix": 1.5})
+
+
+def test_monocular_runs_keep_their_keyframe_poses_unless_asked():
+    """The joint window alignment is on with a depth sensor and off on monocular depth (its
+    pairwise residuals warp with each keyframe's own aligned prior); None follows mapping's."""
+    rgbd = preset_config("mope")
+    assert mapping_settings(rgbd).window_align is True
+    mono = apply_overrides(rgbd, {"depth_prior_kind": "relative"})
+    assert mapping_settings(mono).window_align is False and mono.mapping.window_align is True
+    on = apply_overrides(mono, {"mono.window_align": True})
+    assert mapping_settings(on).window_align is True
+    follow = apply_overrides(mono, {"mono.window_align": None, "mapping.window_align": False})
+    assert mapping_settings(follow).window_align is False
+    with pytest.raises(ConfigError, match="mono.window_align"):
+        apply_overrides(mono, {"mono.window_align": 1})
 
 
 def test_mope_run_starts_from_the_preset_then_the_file_then_the_flags(tmp_path):

@@ -42,9 +42,11 @@ def test_refinement_pulls_a_perturbed_keyframe_back_and_leaves_true_ones():
               [0.16, -0.02, 0.03, 0.01, 0.06, 0.0])]
     gmap = GaussianMap()
     # a fresh Adam per keyframe, the map the bounds below were set on: the kept Adam's map pulls
-    # the keyframe back less (11.7 -> 7.0 mm, 0.41 -> 0.25 deg; docs/decisions.md)
+    # the keyframe back less (11.7 -> 7.0 mm, 0.41 -> 0.25 deg; docs/decisions.md). The joint
+    # window alignment off: it would correct the keyframe before this refinement is called
     mapper = Mapper(gmap, None, K, 160, 120,
-                    MappingConfig(pose_refine=False, keep_optimizer_state=False),
+                    MappingConfig(pose_refine=False, keep_optimizer_state=False,
+                                  window_align=False),
                     PermanenceConfig(), AblationConfig(), backend="auto", seed=0)
     window = []
     for i, P in enumerate(poses[:2]):  # two keyframes at their true poses build the map

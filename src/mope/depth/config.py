@@ -55,6 +55,8 @@ class MonoDepthConfig:
     """Monocular runs: insert where the map lies over this fraction of D_t behind (None: mapping's)."""
     color_depth_mix: float | None = 0.8
     """Monocular runs: the mapping loss's alpha, the colour's share (None: mapping.color_depth_mix)."""
+    window_align: bool | None = False
+    """Monocular runs: the joint window alignment of keyframe poses (None: mapping.window_align)."""
 
     def __post_init__(self) -> None:
         from mope.errors import FLAG, Rule, check_fields, count, num
@@ -81,4 +83,5 @@ class MonoDepthConfig:
             "tracking_depth_weight": num(0, none=True), "metric_refine_scale": FLAG,
             "tracking_keyframe_weight": num(0, none=True),
             "tracking_max_jump_ratio": num(0, none=True),
-            "insert_behind_rel": num(0, none=True), "color_depth_mix": num(0, 1, none=True)})
+            "insert_behind_rel": num(0, none=True), "color_depth_mix": num(0, 1, none=True),
+            "window_align": Rule(lambda v: isinstance(v, bool), "true or false", none=True)})

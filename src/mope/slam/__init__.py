@@ -7,6 +7,8 @@ Where each line of Algorithm 1 lives:
   * predict / render / track                                     -> system.ConstantVelocity,
                                                                     gaussians.render_map, tracker
   * keyframe decision and window                                 -> keyframes
+  * the window keyframes' joint pose alignment                   -> tracker.align_window
+                                                                    (run by mapper)
   * insertion, window optimisation, cleanup, final refinement    -> mapper
   * the per-frame order                                          -> system.System.process
 """

@@ -246,6 +246,14 @@ class MappingConfig:
     """Hard cap on the map size (densification stops there)."""
     pose_refine: bool = False
     """Re-align the window keyframes but the oldest to the map after each window optimisation."""
+    window_align: bool = True
+    """Before mapping a keyframe, re-align the window's poses jointly on their pairwise residuals."""
+    window_align_span: int = 2
+    """The joint alignment compares keyframes at most this many window places apart."""
+    window_align_iterations: int = 3
+    """LM iterations of the joint alignment (at the finest pyramid level)."""
+    window_align_stride: int = 2
+    """A keyframe's pixels enter the joint alignment on a grid of this step (1: every pixel)."""
     pose_refine_max_step: float = 0.02
     """A refinement that moves a keyframe more than this (m) is not kept (a divergence)."""
     pose_refine_max_deg: float = 1.0
@@ -277,6 +285,9 @@ class MappingConfig:
             "prune_max_scale": num(0, lo_open=True), "max_gaussians": count(1, 100_000_000),
             "cleanup_every": count(1, 10000), "exposure_compensation": FLAG,
             "pose_refine": FLAG, "pose_refine_max_step": num(0, lo_open=True),
+            "window_align": FLAG, "window_align_span": count(1, 1000),
+            "window_align_iterations": count(1, MAX_ITERATIONS),
+            "window_align_stride": count(1, 64),
             "pose_refine_max_deg": num(0, 180, lo_open=True),
             "final_iterations_per_keyframe": count(0, MAX_ITERATIONS),
             "final_max_iterations": count(0, 10 * MAX_ITERATIONS)})
@@ -460,7 +471,8 @@ def mapping_settings(cfg: SlamConfig) -> MappingConfig:
     consistency corrects (metric networks get the same share). The config keeps every field
     as given."""
     return _with_mono(cfg, cfg.mapping, {"insert_behind_rel": "insert_behind_rel",
-                                         "color_depth_mix": "color_depth_mix"})
+                                         "color_depth_mix": "color_depth_mix",
+                                         "window_align": "window_align"})
 
 
 def _with_mono(cfg: SlamConfig, section, fields: dict[str, str]):

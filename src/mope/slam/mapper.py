@@ -311,6 +311,37 @@ class Mapper:
             self.stats["pose_refinements"] += 1
         return out
 
+    def align_window(self, keyframes: list[Keyframe]) -> list[float]:
+        """Re-align the window's keyframes but the oldest jointly (``tracker.align_window``):
+        each against its neighbours' images and depth, the tracker's residuals and weights,
+        the map not involved. The solution is kept unless it moves a keyframe more than
+        ``pose_refine_max_step`` / ``_deg``. Returns each keyframe's correction (m; all 0 when
+        none was kept)."""
+        from mope.slam.keyframes import rotation_angle_deg
+        from mope.slam.tracker import WindowView, align_window, to_gray
+
+        cfg = self.cfg
+        views = [WindowView(to_gray(kf.rgb), kf.depth,
+                            tracking_weight(kf.p, confidence_weight(kf.beta, self.perm.w_min)),
+                            (kf.depth > 0) & (kf.p < self.perm.tau_ins), kf.pose_c2w)
+                 for kf in keyframes]
+        with torch.no_grad():
+            poses, _ = align_window(views, self.K, self.tracking, fixed=1,
+                                    iterations=cfg.window_align_iterations,
+                                    span=cfg.window_align_span,
+                                    stride=cfg.window_align_stride)
+        steps = [0.0]  # the oldest holds the gauge
+        for kf, pose in zip(keyframes[1:], poses[1:]):
+            rel = torch.linalg.inv(kf.pose_c2w.to(torch.float64)) @ pose
+            if float(rel[:3, 3].norm()) > cfg.pose_refine_max_step or \
+                    rotation_angle_deg(rel[:3, :3]) > cfg.pose_refine_max_deg:
+                return [0.0] * len(keyframes)
+            steps.append(float(rel[:3, 3].norm()))
+        for kf, pose in zip(keyframes[1:], poses[1:]):
+            kf.pose_c2w = pose.to(kf.pose_c2w).clone()
+        self.stats["pose_refinements"] += sum(s > 0 for s in steps)
+        return steps
+
     # ------------------------------------------------------------------ (4) cleanup
     def cleanup(self, keyframes: list[Keyframe]) -> int:
         """Gaussian-level post-cleanup over a bounded set of keyframes: evidence h^obs, h^dyn ->
@@ -347,8 +378,14 @@ class Mapper:
     # ------------------------------------------------------------------ keyframe / final
     def map_keyframe(self, kf: Keyframe, window: list[Keyframe], evidence: list[Keyframe]) -> dict:
         """Everything a keyframe triggers, in the paper's order: gate + insert, optimise the
-        window (+ train the uncertainty model), cleanup."""
+        window (+ train the uncertainty model), cleanup; before them the window's poses are
+        aligned jointly (``window_align``)."""
+        if self.cfg.window_align and len(window) > 1:
+            # before the insertion, so the new keyframe's Gaussians go in at its aligned pose
+            info_align = self.align_window(window)
         info = self.insert(kf)
+        if self.cfg.window_align and len(window) > 1:
+            info["window_corrections_m"] = info_align
         iters = self.cfg.first_iterations if self.num_keyframes_mapped == 0 else self.cfg.iterations
         info["loss"] = self.optimise(window, iters)
         if self.cfg.pose_refine and len(window) > 1:
