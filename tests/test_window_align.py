@@ -115,7 +115,29 @@ def test_mapper_keeps_a_joint_solution_within_its_step_bound(max_step, kept):
     if kept:
         assert steps[0] == 0.0 and all(s > 0.002 for s in steps[1:]), steps
         assert all(t < 1e-3 for t, _ in after[1:]), after
-        assert mapper.stats["pose_refinements"] == 4
+        assert mapper.stats["window_alignments"] == 1
     else:  # a correction above the bound is a divergence: nothing moves
         assert steps == [0.0] * 5
+        assert all(torch.equal(kf.pose_c2w, Q) for kf, Q in zip(window, stored))
+        assert mapper.stats["window_alignments"] == 0
+
+
+@pytest.mark.parametrize("on", [True, False])
+def test_mapping_a_keyframe_aligns_the_window_first_when_on(on):
+    """``map_keyframe`` aligns the window (its corrections in the info) and leaves every pose as
+    stored when ``window_align`` is off."""
+    stored = _perturbed(3)
+    window = [_keyframe(k, P, Q) for k, (P, Q) in enumerate(zip(TRUE, stored))]
+    mapper = Mapper(GaussianMap(), None, K, 160, 120,
+                    MappingConfig(window_align=on, window_align_iterations=8,
+                                  window_align_span=4, iterations=2, first_iterations=2),
+                    PermanenceConfig(), AblationConfig(), backend="auto", seed=0)
+    info = mapper.map_keyframe(window[-1], window, window)
+    after = _errors([kf.pose_c2w for kf in window])
+    if on:
+        assert len(info["window_corrections_m"]) == 5 and info["window_corrections_m"][4] > 0.002
+        assert all(t < 1e-3 for t, _ in after[1:]), after
+        assert mapper.stats["window_alignments"] == 1
+    else:
+        assert "window_corrections_m" not in info
         assert all(torch.equal(kf.pose_c2w, Q) for kf, Q in zip(window, stored))

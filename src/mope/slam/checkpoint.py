@@ -98,7 +98,7 @@ def mapper_state(mapper) -> dict:
 def load_mapper_state(mapper, d: dict) -> None:
     """Restore ``mapper_state`` onto a mapper whose map is already restored (a persistent
     optimiser is rebuilt on the map's parameters, then its state loaded)."""
-    mapper.stats = dict(d["stats"])
+    mapper.stats.update(d["stats"])  # a counter added since the checkpoint keeps its 0
     mapper.num_keyframes_mapped = int(d["num_keyframes_mapped"])
     mapper.rng.setstate(_tuples(d["rng"]))
     if d["optimizer"] is not None:

@@ -90,7 +90,7 @@ class Mapper:
         self.num_keyframes_mapped = 0
         self.tracking = tracking if tracking is not None else TrackingConfig()
         self.stats = {"inserted": 0, "skipped_insertions": 0, "decayed": 0, "densified": 0,
-                      "pruned": 0, "pose_refinements": 0}
+                      "pruned": 0, "pose_refinements": 0, "window_alignments": 0}
         # the run's Adam (keep_optimizer_state); its rows follow the map's (sync_optimizer)
         self.opt: torch.optim.Adam | None = self._optimizer() if cfg.keep_optimizer_state \
             else None
@@ -314,7 +314,8 @@ class Mapper:
     def align_window(self, keyframes: list[Keyframe]) -> list[float]:
         """Re-align the window's keyframes but the oldest jointly (``tracker.align_window``):
         each against its neighbours' images and depth, the tracker's residuals and weights,
-        the map not involved. The solution is kept unless it moves a keyframe more than
+        the map not involved, the exposure held (keyframes in the map's brightness,
+        ``exposure_compensation``). The solution is kept unless it moves a keyframe more than
         ``pose_refine_max_step`` / ``_deg``. Returns each keyframe's correction (m; all 0 when
         none was kept)."""
         from mope.slam.keyframes import rotation_angle_deg
@@ -326,10 +327,12 @@ class Mapper:
                             (kf.depth > 0) & (kf.p < self.perm.tau_ins), kf.pose_c2w)
                  for kf in keyframes]
         with torch.no_grad():
-            poses, _ = align_window(views, self.K, self.tracking, fixed=1,
-                                    iterations=cfg.window_align_iterations,
-                                    span=cfg.window_align_span,
-                                    stride=cfg.window_align_stride)
+            poses, info = align_window(views, self.K, self.tracking, fixed=1,
+                                       iterations=cfg.window_align_iterations,
+                                       span=cfg.window_align_span,
+                                       stride=cfg.window_align_stride)
+        if info["iterations"] == 0:
+            return [0.0] * len(keyframes)
         steps = [0.0]  # the oldest holds the gauge
         for kf, pose in zip(keyframes[1:], poses[1:]):
             rel = torch.linalg.inv(kf.pose_c2w.to(torch.float64)) @ pose
@@ -339,7 +342,7 @@ class Mapper:
             steps.append(float(rel[:3, 3].norm()))
         for kf, pose in zip(keyframes[1:], poses[1:]):
             kf.pose_c2w = pose.to(kf.pose_c2w).clone()
-        self.stats["pose_refinements"] += sum(s > 0 for s in steps)
+        self.stats["window_alignments"] += 1
         return steps
 
     # ------------------------------------------------------------------ (4) cleanup
@@ -380,12 +383,14 @@ class Mapper:
         """Everything a keyframe triggers, in the paper's order: gate + insert, optimise the
         window (+ train the uncertainty model), cleanup; before them the window's poses are
         aligned jointly (``window_align``)."""
-        if self.cfg.window_align and len(window) > 1:
-            # before the insertion, so the new keyframe's Gaussians go in at its aligned pose
-            info_align = self.align_window(window)
+        # keyframes hold the map's brightness only with exposure_compensation, and the joint
+        # alignment compares them at a fixed exposure
+        align = self.cfg.window_align and self.cfg.exposure_compensation and len(window) > 1
+        # before the insertion, so the new keyframe's Gaussians go in at its aligned pose
+        corrections = self.align_window(window) if align else None
         info = self.insert(kf)
-        if self.cfg.window_align and len(window) > 1:
-            info["window_corrections_m"] = info_align
+        if corrections is not None:
+            info["window_corrections_m"] = corrections
         iters = self.cfg.first_iterations if self.num_keyframes_mapped == 0 else self.cfg.iterations
         info["loss"] = self.optimise(window, iters)
         if self.cfg.pose_refine and len(window) > 1:

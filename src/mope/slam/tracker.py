@@ -519,7 +519,7 @@ class WindowView:
 
 
 def align_window(views: Sequence[WindowView], K: Tensor, cfg: TrackingConfig, fixed: int = 1,
-                 iterations: int = 4, levels: int = 1, span: int = 2, stride: int = 1
+                 iterations: int = 4, span: int = 2, stride: int = 1
                  ) -> tuple[list[Tensor], dict]:
     """Joint refinement of the poses of a window of keyframes on their pairwise residuals: every
     view i's pixels against every view j's image and depth with 0 < |i - j| <= span, the
@@ -528,26 +528,25 @@ def align_window(views: Sequence[WindowView], K: Tensor, cfg: TrackingConfig, fi
 
     The first ``fixed`` views hold the gauge. Increments are left perturbations in the world,
     P_i <- exp(xi_i) P_i, so the pair's transform T_ij = P_j^-1 P_i moves by
-    Ad(P_j^-1) (xi_i - xi_j) (``adjoint8``). LM on the stacked 6(n - fixed) system, steps kept
-    only when the mean weighted residual falls, on the finest ``levels`` pyramid levels. A view's
-    own pixels enter on a grid of this ``stride`` (its image and depth, as a reference, at full
-    resolution): the pairs cost stride^2 less, and neighbouring pixels add little information.
+    Ad(P_j^-1) (xi_i - xi_j) (``adjoint8``). LM on the stacked 6(n - fixed) system at the full
+    resolution (the poses start within a few mm of their optimum), steps kept only when the
+    mean weighted residual falls. A view's own pixels enter on a grid of this ``stride`` (its
+    image and depth, as a reference, at full resolution): the pairs cost stride^2 less, and
+    neighbouring pixels add little information.
 
-    Args: views (n,); K (3,3) at the views' resolution. Returns the poses (n) (4,4) float64 and
-    an info dict (chi2 before / after, iterations kept).
+    Args: views (n,); K (3,3) at the views' resolution. Returns the poses (n) (4,4) float64 (the
+    inputs where no step was kept) and an info dict (chi2 before / after, iterations kept).
     """
     n = len(views)
-    poses = [v.pose_c2w.detach().to(torch.float64) for v in views]
+    dev = views[0].gray.device
+    poses = [v.pose_c2w.detach().to(dev, torch.float64) for v in views]
     info = {"chi2_before": float("nan"), "chi2_after": float("nan"), "iterations": 0}
     free = n - fixed
     if free <= 0:
         return poses, info
     f32 = torch.float32
-    dev = views[0].gray.device
     cfg = replace(cfg, exposure=False)
     K = K.detach().to(dev, f32)
-    n_lv = _n_levels(views[0].gray.shape[1], cfg)
-    use = min(levels, n_lv)
     frames, maps = [], []
     for v in views:
         d = torch.where((v.depth > 0) & (v.depth < cfg.depth_max), v.depth,
@@ -557,21 +556,20 @@ def align_window(views: Sequence[WindowView], K: Tensor, cfg: TrackingConfig, fi
             grid = torch.zeros_like(w)
             grid[stride // 2::stride, stride // 2::stride] = 1
             w = w * grid
-        frames.append(_frame_levels(v.gray.to(f32), d, w, K, use, cfg))
+        frames.append(_frame_levels(v.gray.to(f32), d, w, K, 1, cfg)[0])
         dv = torch.where(v.valid, d, torch.zeros_like(d))
-        maps.append(_reference_maps(v.gray.to(f32), dv, v.valid.to(f32), K, use, cfg))
+        maps.append(_reference_maps(v.gray.to(f32), dv, v.valid.to(f32), K, 1, cfg)[0])
     pairs = [(i, j) for i in range(n) for j in range(n) if i != j and abs(i - j) <= span
              and (i >= fixed or j >= fixed)]
     ab = torch.tensor([1.0, 0.0], dtype=f32, device=dev)
 
-    def system(ps: list[Tensor], li: int):
+    def system(ps: list[Tensor]):
         H = torch.zeros(6 * free, 6 * free, dtype=torch.float64, device=dev)
         g = torch.zeros(6 * free, dtype=torch.float64, device=dev)
         chi2 = wsum = 0.0
         for i, j in pairs:
             inv_j = torch.linalg.inv(ps[j])
-            ne = _normal_equations(_Level(frames[i][li], maps[j][li]), (inv_j @ ps[i]).to(f32),
-                                   ab, cfg)
+            ne = _normal_equations(_Level(frames[i], maps[j]), (inv_j @ ps[i]).to(f32), ab, cfg)
             if ne is None:
                 continue
             A = adjoint8(inv_j)[:6, :6]
@@ -588,35 +586,33 @@ def align_window(views: Sequence[WindowView], K: Tensor, cfg: TrackingConfig, fi
                         H[ra, rb] += sa * sb * Hp
         return H, g, chi2, wsum
 
-    for li in reversed(range(use)):  # coarsest of the used levels first
-        H, g, chi2, wsum = system(poses, li)
-        if wsum <= 0:
-            continue
-        if li == use - 1:
-            info["chi2_before"] = chi2 / wsum
-        lam = cfg.lm_damping
-        for _ in range(iterations):
-            A = H / wsum + lam * torch.diag(torch.diag(H / wsum).clamp_min(1e-9))
-            try:
-                delta = -torch.linalg.solve(A, g / wsum)
-            except RuntimeError:
+    H, g, chi2, wsum = system(poses)
+    if wsum <= 0:
+        return poses, info
+    info["chi2_before"] = info["chi2_after"] = chi2 / wsum
+    lam = cfg.lm_damping
+    for _ in range(iterations):
+        A = H / wsum + lam * torch.diag(torch.diag(H / wsum).clamp_min(1e-9))
+        try:
+            delta = -torch.linalg.solve(A, g / wsum)
+        except RuntimeError:
+            break
+        if not bool(torch.isfinite(delta).all()):
+            break
+        new = poses[:fixed] + [se3_exp(delta[6 * k:6 * k + 6]) @ poses[fixed + k]
+                               for k in range(free)]
+        H_n, g_n, chi2_n, wsum_n = system(new)
+        if wsum_n > 0 and chi2_n / wsum_n <= chi2 / wsum:
+            poses, H, g, chi2, wsum = new, H_n, g_n, chi2_n, wsum_n
+            info["iterations"] += 1
+            lam = max(lam * 0.3, 1e-7)
+            if float(delta.norm()) < cfg.convergence_eps:
                 break
-            if not bool(torch.isfinite(delta).all()):
+        else:
+            lam *= 10.0
+            if lam > 1e4:
                 break
-            new = poses[:fixed] + [se3_exp(delta[6 * k:6 * k + 6]) @ poses[fixed + k]
-                                   for k in range(free)]
-            H_n, g_n, chi2_n, wsum_n = system(new, li)
-            if wsum_n > 0 and chi2_n / wsum_n <= chi2 / wsum:
-                poses, H, g, chi2, wsum = new, H_n, g_n, chi2_n, wsum_n
-                info["iterations"] += 1
-                lam = max(lam * 0.3, 1e-7)
-                if float(delta.norm()) < cfg.convergence_eps:
-                    break
-            else:
-                lam *= 10.0
-                if lam > 1e4:
-                    break
-        info["chi2_after"] = chi2 / wsum
+    info["chi2_after"] = chi2 / wsum
     return poses, info
 
 
