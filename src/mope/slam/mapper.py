@@ -288,22 +288,17 @@ class Mapper:
         time against the map as it stands (block coordinate descent alternating with the map
         optimisation): the mapping loss is no pose objective (``docs/ARCHITECTURE.md``), the
         tracker's is, and it is the same alignment that produced the pose."""
-        from mope.slam.keyframes import rotation_angle_deg
         from mope.slam.tracker import Tracker
 
-        cfg = self.cfg
         out = []
         tracker = Tracker(self.tracking)  # fresh: no residual history, nothing committed
         for kf in keyframes:
             with torch.no_grad():
                 r = render_map(self.map, kf.pose_c2w, self.K, self.w, self.h, self.backend)
-                weight = tracking_weight(kf.p, confidence_weight(kf.beta, self.perm.w_min))
-                res = tracker.track(kf.rgb, kf.depth, weight, r.color, r.depth, r.alpha,
-                                    self.K, kf.pose_c2w)
-            rel = torch.linalg.inv(kf.pose_c2w) @ res.pose_c2w.to(kf.pose_c2w)
-            step = float(rel[:3, 3].norm())
-            if res.lost or step > cfg.pose_refine_max_step or \
-                    rotation_angle_deg(rel[:3, :3]) > cfg.pose_refine_max_deg:
+                res = tracker.track(kf.rgb, kf.depth, self._source_weight(kf), r.color,
+                                    r.depth, r.alpha, self.K, kf.pose_c2w)
+            step = None if res.lost else self._bounded_step(kf.pose_c2w, res.pose_c2w)
+            if step is None:
                 out.append(0.0)
                 continue
             kf.pose_c2w = res.pose_c2w.to(kf.pose_c2w).clone()
@@ -318,12 +313,10 @@ class Mapper:
         ``exposure_compensation``). The solution is kept unless it moves a keyframe more than
         ``pose_refine_max_step`` / ``_deg``. Returns each keyframe's correction (m; all 0 when
         none was kept)."""
-        from mope.slam.keyframes import rotation_angle_deg
         from mope.slam.tracker import WindowView, align_window, to_gray
 
         cfg = self.cfg
-        views = [WindowView(to_gray(kf.rgb), kf.depth,
-                            tracking_weight(kf.p, confidence_weight(kf.beta, self.perm.w_min)),
+        views = [WindowView(to_gray(kf.rgb), kf.depth, self._source_weight(kf),
                             (kf.depth > 0) & (kf.p < self.perm.tau_ins), kf.pose_c2w)
                  for kf in keyframes]
         with torch.no_grad():
@@ -335,15 +328,30 @@ class Mapper:
             return [0.0] * len(keyframes)
         steps = [0.0]  # the oldest holds the gauge
         for kf, pose in zip(keyframes[1:], poses[1:]):
-            rel = torch.linalg.inv(kf.pose_c2w.to(torch.float64)) @ pose
-            if float(rel[:3, 3].norm()) > cfg.pose_refine_max_step or \
-                    rotation_angle_deg(rel[:3, :3]) > cfg.pose_refine_max_deg:
+            step = self._bounded_step(kf.pose_c2w, pose)
+            if step is None:
                 return [0.0] * len(keyframes)
-            steps.append(float(rel[:3, 3].norm()))
+            steps.append(step)
         for kf, pose in zip(keyframes[1:], poses[1:]):
             kf.pose_c2w = pose.to(kf.pose_c2w).clone()
         self.stats["window_alignments"] += 1
         return steps
+
+    def _source_weight(self, kf: Keyframe) -> Tensor:
+        """(h,w) a keyframe's pixels' weight in a pose alignment, (1 - p) w, as the tracker's."""
+        return tracking_weight(kf.p, confidence_weight(kf.beta, self.perm.w_min))
+
+    def _bounded_step(self, pose: Tensor, new: Tensor) -> float | None:
+        """The translation (m) of a pose correction (4,4) -> (4,4), or None when it moves more
+        than ``pose_refine_max_step`` or turns more than ``pose_refine_max_deg`` (a divergence)."""
+        from mope.slam.keyframes import rotation_angle_deg
+
+        rel = torch.linalg.inv(pose.to(torch.float64)) @ new.to(torch.float64)
+        step = float(rel[:3, 3].norm())
+        if step > self.cfg.pose_refine_max_step or \
+                rotation_angle_deg(rel[:3, :3]) > self.cfg.pose_refine_max_deg:
+            return None
+        return step
 
     # ------------------------------------------------------------------ (4) cleanup
     def cleanup(self, keyframes: list[Keyframe]) -> int:
